@@ -33,8 +33,9 @@ class EmmaConfig(PreTrainedConfig):
     # `declare-lab/Emma-X`) or a local folder in the same layout; `tiny` = a random `model.tiny_config()`
     # model (tests, demos; nothing to download).
     backbone: str = "openvla/openvla-7b"
-    # Llama-2 tokenizer: a folder holding `tokenizer.model` or the file itself. Empty = the backbone folder,
-    # or for `tiny` `$EMMA_SHARED/data/llama2_tokenizer/tokenizer.model` (there is no folder to look in).
+    # Llama-2 tokenizer: a folder holding `tokenizer.model` or the file itself. Empty = the backbone's
+    # `tokenizer.model` (of a Hub id, only that file is downloaded), or for `tiny`
+    # `$EMMA_SHARED/data/llama2_tokenizer/tokenizer.model` (there is no folder to look in).
     tokenizer_path: str = ""
     # Dataset/env image key the policy looks at (Bridge's over-the-shoulder camera).
     camera_key: str = "observation.images.image_0"
@@ -67,9 +68,14 @@ class EmmaConfig(PreTrainedConfig):
     # `until_segment_end`: distance on the 224 grid at which the look-ahead counts as reached.
     segment_end_threshold_px: float = 10.0
     # What a reuse keeps: `high_level` = everything before the low-level part (Emma-X: REASONING, SUBTASK,
-    # NEXT GRIPPER; MOVEMENT + POLICIES are regenerated); `all_reasoning` = the movement too, so only the
-    # actions are regenerated (ECoT's frozen reasoning: the cheapest, but the movement text then lags).
+    # NEXT GRIPPER; MOVEMENT + POLICIES are regenerated); `all_reasoning` = the movement and the action
+    # marker too, so a reuse decodes only action ids: 7, as OpenVLA, unless `execute_action_chunk` (ECoT's
+    # frozen reasoning: the cheapest, but the movement text then lags).
     reuse_scope: str = "high_level"
+    # Emma-X training targets: the POLICIES block holds the actions of steps t .. t + chunk_size - 1 as
+    # `;`-separated groups (LeRobot loads them through `action_delta_indices`; groups past the episode's end
+    # are left out). 1 = the release's single policy; more makes `execute_action_chunk` worth it.
+    chunk_size: int = 1
     # Execute every valid 7-id group of Emma-X's POLICIES block, one per `select_action` call, before
     # generating again (the release's robot loop runs them all); `False` executes only the first.
     execute_action_chunk: bool = False
@@ -137,6 +143,13 @@ class EmmaConfig(PreTrainedConfig):
             raise ValueError(f"reasoning_refresh_steps must be >= 1, got {self.reasoning_refresh_steps}")
         if not self.segment_end_threshold_px >= 0:
             raise ValueError(f"segment_end_threshold_px must be >= 0, got {self.segment_end_threshold_px}")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        if self.chunk_size > 1 and self.cot_format != "emma_x":
+            raise ValueError(
+                f"chunk_size > 1 needs cot_format='emma_x' (only its POLICIES block holds several actions), "
+                f"got {self.cot_format!r}"
+            )
         if self.max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {self.max_new_tokens}")
         self._validate_lora()
@@ -165,22 +178,23 @@ class EmmaConfig(PreTrainedConfig):
         )
 
     def resolved_tokenizer_path(self) -> str:
-        """`tokenizer_path`, else the tiny default or the backbone's folder (Hub ids are resolved there)."""
+        """`tokenizer_path`, else the tiny default or the backbone's `tokenizer.model` (of a Hub id, only
+        that file is downloaded)."""
         if self.tokenizer_path:
             return self.tokenizer_path
         if self.backbone == TINY_BACKBONE:
             return str(shared_dir() / "data" / "llama2_tokenizer" / "tokenizer.model")
-        from lerobot_emma.model.loading import resolve_checkpoint  # keeps huggingface_hub out of import
+        from lerobot_emma.model.loading import checkpoint_file  # keeps huggingface_hub out of import
 
-        return str(resolve_checkpoint(self.backbone))
+        return str(checkpoint_file(self.backbone, "tokenizer.model"))
 
     @property
     def observation_delta_indices(self) -> None:
         return None
 
     @property
-    def action_delta_indices(self) -> None:
-        return None
+    def action_delta_indices(self) -> list[int] | None:
+        return list(range(self.chunk_size)) if self.chunk_size > 1 else None
 
     @property
     def reward_delta_indices(self) -> None:

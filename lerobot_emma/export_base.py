@@ -11,10 +11,9 @@ file), and the pre/post-processors.
     lerobot-train --policy.path=outputs/bases/openvla-7b --peft.r=32 --dataset.repo_id=<you>/bridge_emma ...
 
 With `--dataset.*` the config gets the dataset's features and the processors its statistics. Without,
-they carry none: `lerobot-train --policy.path` fills in the features and the normaliser's statistics from
-its own dataset, but not those of `emma_clamp_action`, which then cannot keep the gripper raw (OpenVLA's
-convention) and lets it be normalised like the other dimensions. So export with the dataset you will
-fine-tune on.
+they carry none, and `lerobot-train --policy.path` fills in the features and the (un)normaliser's
+statistics from its own dataset; the Emma steps need none (they carry the raw gripper around the
+normaliser), so either way the gripper stays raw, as OpenVLA keeps it.
 """
 
 from __future__ import annotations
@@ -31,8 +30,6 @@ from lerobot_emma.cli import parse_config
 from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.modeling_emma import EmmaPolicy
 from lerobot_emma.processor_emma import make_emma_pre_post_processors
-
-logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -99,11 +96,6 @@ def check(cfg: ExportConfig) -> Path:
 
 def dataset_metadata(dataset: ExportDatasetConfig) -> LeRobotDatasetMetadata | None:
     if not dataset.given:
-        logger.warning(
-            "no --dataset.repo_id / --dataset.root: the processors carry no statistics. lerobot-train "
-            "--policy.path fills in the normaliser's from its dataset, but emma_clamp_action keeps OpenVLA's "
-            "raw gripper only with statistics given here"
-        )
         return None
     return LeRobotDatasetMetadata(dataset.resolved_repo_id, root=dataset.root)
 

@@ -1,21 +1,24 @@
-"""Pre/post-processors of the Emma policy: LeRobot's standard steps plus two registered Emma steps.
+"""Pre/post-processors of the Emma policy: LeRobot's standard steps plus registered Emma steps.
 
-Preprocessor: rename -> add batch dim -> normalise -> `emma_clamp_action` -> `emma_pack_inputs` -> device.
-Postprocessor: `emma_gripper_passthrough` -> unnormalise -> cpu.
+Preprocessor: rename -> add batch dim -> `emma_stash_gripper` -> normalise -> `emma_clamp_action` ->
+`emma_pack_inputs` -> device.
+Postprocessor: `emma_stash_gripper` -> unnormalise -> `emma_gripper_passthrough` -> cpu.
 
 The standard steps keep their registry names (`rename_observations_processor`, `normalizer_processor`,
 `unnormalizer_processor`, `device_processor`) because `lerobot-train` / `lerobot-eval` override them by
-name. LeRobot's QUANTILES mode is OpenVLA's BOUNDS_Q99 without the clip and without the gripper mask, so
-`emma_clamp_action` clips the normalised action to [-1, 1] and puts the raw gripper value (0 = close,
-1 = open) back, and `emma_gripper_passthrough` does the inverse on the way out so the unnormaliser returns
-the predicted gripper value unchanged.
+name. LeRobot's QUANTILES mode is OpenVLA's BOUNDS_Q99 without the clip and without the gripper mask
+(OpenVLA leaves the gripper, 0 = close, 1 = open, raw). So `emma_stash_gripper` copies the gripper column
+into the transition's complementary data, which the (un)normaliser passes through untouched, and the step
+after it puts that raw value back: `emma_clamp_action` also clips the action to [-1, 1],
+`emma_gripper_passthrough` returns the predicted gripper unchanged. The Emma steps hold no statistics, so
+they stay right when `lerobot-train --policy.path` overrides only the (un)normaliser's.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -35,7 +38,7 @@ from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.configuration import OpenVLAConfig, tiny_config
 from lerobot_emma.model.image_processing import preprocess_images
-from lerobot_emma.model.loading import resolve_checkpoint
+from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.model.tokenization import load_llama2_tokenizer
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
@@ -51,6 +54,7 @@ ATTENTION_MASK = "observation.emma.attention_mask"
 LABELS = "observation.emma.labels"
 ACTION_MASK = "observation.emma.action_mask"
 PROMPT_LENGTH = "observation.emma.prompt_length"
+ACTION_DIM = 7
 GRIPPER_DIM = 6  # Bridge action layout: 6 end-effector deltas, then the gripper
 
 
@@ -58,7 +62,7 @@ def backbone_config(backbone: str) -> OpenVLAConfig:
     """The backbone's architecture config without loading weights (the image pipeline depends on it)."""
     if backbone == TINY_BACKBONE:
         return tiny_config()
-    return OpenVLAConfig.from_json_file(resolve_checkpoint(backbone) / "config.json")
+    return OpenVLAConfig.from_json_file(checkpoint_file(backbone, "config.json"))
 
 
 @functools.lru_cache(maxsize=4)
@@ -67,36 +71,15 @@ def cached_tokenizer(path: str) -> Any:
     return load_llama2_tokenizer(path)
 
 
-# ----------------------------------------------------------------------------------------- clamp steps
+# ----------------------------------------------------------------------------------------- gripper steps
+
+# Complementary-data key under which the raw gripper column rides past the (un)normaliser.
+RAW_GRIPPER = "_emma_raw_gripper"
 
 
 @dataclass
-class _GripperStatsStep(ProcessorStep):
-    """Holds the action's q01/q99 (as step state, so it is saved next to the normaliser's)."""
-
-    action_stats: dict[str, Any] | None = None
-    _q01: torch.Tensor | None = field(default=None, init=False, repr=False)
-    _q99: torch.Tensor | None = field(default=None, init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        stats = (self.action_stats or {}).get(schema.ACTION) or {}
-        if "q01" in stats and "q99" in stats:
-            self._q01 = torch.as_tensor(stats["q01"], dtype=torch.float32).reshape(-1)
-            self._q99 = torch.as_tensor(stats["q99"], dtype=torch.float32).reshape(-1)
-        self.action_stats = None  # tensors go through state_dict, not the JSON config
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        if self._q01 is None or self._q99 is None:
-            return {}
-        return {"q01": self._q01.clone(), "q99": self._q99.clone()}
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        self._q01, self._q99 = state["q01"].float(), state["q99"].float()
-
-    def _span(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        q01 = self._q01[GRIPPER_DIM].to(like.device, like.dtype)
-        q99 = self._q99[GRIPPER_DIM].to(like.device, like.dtype)
-        return q01, q99
+class _ActionStep(ProcessorStep):
+    """A step that rewrites only the action: features unchanged, nothing to save."""
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -104,42 +87,58 @@ class _GripperStatsStep(ProcessorStep):
         return features
 
 
-@ProcessorStepRegistry.register(name="emma_clamp_action")
+@ProcessorStepRegistry.register(name="emma_stash_gripper")
 @dataclass
-class EmmaClampActionStep(_GripperStatsStep):
-    """After the normaliser: clip the action to [-1, 1] and restore the raw gripper (OpenVLA's mask).
-
-    Without statistics (no dataset) the normaliser is the identity, so the gripper is already raw.
-    """
+class EmmaStashGripperStep(_ActionStep):
+    """Before the (un)normaliser: copy the raw gripper column (last dim of (B, 7) or (B, K, 7)) aside."""
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         action = transition.get(TransitionKey.ACTION)
         if action is None:
             return transition
-        action = torch.as_tensor(action).clone()
-        if self._q01 is not None:
-            q01, q99 = self._span(action)
-            action[..., GRIPPER_DIM] = 0.5 * (action[..., GRIPPER_DIM] + 1) * (q99 - q01) + q01
+        data = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        data[RAW_GRIPPER] = torch.as_tensor(action)[..., GRIPPER_DIM].clone()
         transition = transition.copy()
-        transition[TransitionKey.ACTION] = action.clamp(-1.0, 1.0)
+        transition[TransitionKey.COMPLEMENTARY_DATA] = data
         return transition
+
+
+@dataclass
+class _RestoreGripperStep(_ActionStep):
+    """After the (un)normaliser: put the gripper column `emma_stash_gripper` kept back, and drop it."""
+
+    def finish(self, action: torch.Tensor) -> torch.Tensor:
+        """The action once the raw gripper is back (subclasses clip it)."""
+        return action
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        action = transition.get(TransitionKey.ACTION)
+        if action is None:
+            return transition
+        data = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        if RAW_GRIPPER not in data:
+            raise KeyError(f"{type(self).__name__} needs emma_stash_gripper before the (un)normaliser")
+        action = torch.as_tensor(action).clone()
+        action[..., GRIPPER_DIM] = data.pop(RAW_GRIPPER).to(action.device, action.dtype)
+        transition = transition.copy()
+        transition[TransitionKey.ACTION] = self.finish(action)
+        transition[TransitionKey.COMPLEMENTARY_DATA] = data
+        return transition
+
+
+@ProcessorStepRegistry.register(name="emma_clamp_action")
+@dataclass
+class EmmaClampActionStep(_RestoreGripperStep):
+    """After the normaliser: the raw gripper back (OpenVLA's mask), the action clipped to [-1, 1]."""
+
+    def finish(self, action: torch.Tensor) -> torch.Tensor:
+        return action.clamp(-1.0, 1.0)
 
 
 @ProcessorStepRegistry.register(name="emma_gripper_passthrough")
 @dataclass
-class EmmaGripperPassthroughStep(_GripperStatsStep):
-    """Before the unnormaliser: re-normalise the predicted gripper so the unnormaliser hands it back as is."""
-
-    def __call__(self, transition: EnvTransition) -> EnvTransition:
-        action = transition.get(TransitionKey.ACTION)
-        if action is None or self._q01 is None:
-            return transition
-        action = torch.as_tensor(action).clone()
-        q01, q99 = self._span(action)
-        action[..., GRIPPER_DIM] = 2 * (action[..., GRIPPER_DIM] - q01) / (q99 - q01 + 1e-8) - 1
-        transition = transition.copy()
-        transition[TransitionKey.ACTION] = action
-        return transition
+class EmmaGripperPassthroughStep(_RestoreGripperStep):
+    """After the unnormaliser: the predicted gripper back as the model wrote it."""
 
 
 # ----------------------------------------------------------------------------------------- pack step
@@ -165,6 +164,16 @@ def _as_list(value: Any, batch: int) -> list[Any]:
         return [value] * batch
     items = list(value)
     return items if len(items) == batch else [value] * batch
+
+
+def _action_chunks(action: torch.Tensor, is_pad: torch.Tensor | None, batch: int) -> list[torch.Tensor]:
+    """Per row, its (K, 7) actions without the padded ones past the episode's end (the first is real)."""
+    chunks = torch.as_tensor(action).reshape(batch, -1, ACTION_DIM)
+    if is_pad is None:
+        return list(chunks)
+    real = ~torch.as_tensor(is_pad, dtype=torch.bool).reshape(batch, -1)
+    real[:, 0] = True
+    return [chunk[keep] for chunk, keep in zip(chunks, real, strict=True)]
 
 
 @ProcessorStepRegistry.register(name="emma_pack_inputs")
@@ -214,20 +223,24 @@ class EmmaPackInputsStep(ProcessorStep):
         use = gripper if self.gripper_source == "dataset" and gripper is not None else NOT_FOUND
         return emma_x_prompt_ids(self.tokenizer, task, list(use))
 
-    def target(self, row: dict[str, Any], action: torch.Tensor) -> tuple[list[int], list[int]]:
-        """Target ids and the positions of the action ids in them, for one training row."""
+    def target(self, row: dict[str, Any], actions: torch.Tensor) -> tuple[list[int], list[int]]:
+        """Target ids and the positions of the action ids in them, for one training row.
+
+        `actions` is (K, 7): this step's action and the next ones, one POLICIES group each (K = 1 unless
+        the policy's `chunk_size` is larger).
+        """
         if self.cot_format == "ecot":
             raise NotImplementedError(
                 "ECoT training targets: the dataset has no TASK/PLAN/VISIBLE OBJECTS/MOVE REASONING/"
                 "GRIPPER POSITION columns to build them from"
             )
-        action_ids = self.action_tokenizer.encode(action.detach().cpu().double().numpy())
+        action_ids = self.action_tokenizer.encode(actions.detach().cpu().double().numpy())
         fields = CotFields(
             subtask=str(row["subtask"] or ""),
             reason=str(row["reason"] or ""),
             gripper_next=row["lookahead"],
             movement=str(row["motion"] or ""),
-            actions=[ids_to_bins(action_ids.tolist(), self.action_tokenizer)],
+            actions=[ids_to_bins(group, self.action_tokenizer) for group in action_ids.tolist()],
         )
         # A frame whose look-ahead pixel is unknown (NaN) is trained without its NEXT GRIPPER block.
         ablations = self.ablations
@@ -245,10 +258,11 @@ class EmmaPackInputsStep(ProcessorStep):
         images = observation[self.camera_key]
         batch = images.shape[0]
         rows = self._rows(observation, data, batch)
+        chunks = None if action is None else _action_chunks(action, data.get("action_is_pad"), batch)
         sequences = []
         for b, row in enumerate(rows):
             prompt = self.prompt_ids(row["task"], row["gripper"])
-            ids, positions = ([], []) if action is None else self.target(row, action.reshape(batch, -1)[b])
+            ids, positions = ([], []) if chunks is None else self.target(row, chunks[b])
             sequences.append((prompt, ids, positions))
         observation.update(self._pad(sequences))
         observation[PIXEL_VALUES] = preprocess_images(
@@ -317,11 +331,6 @@ def make_emma_pre_post_processors(
     config.validate_features()
     steps = make_default_policy_processor_steps(config, dataset_stats)
     backbone = backbone_config(config.backbone)
-    action_stats = (
-        {schema.ACTION: dataset_stats[schema.ACTION]}
-        if dataset_stats and schema.ACTION in dataset_stats
-        else None
-    )
     pack = EmmaPackInputsStep(
         tokenizer_path=config.resolved_tokenizer_path(),
         camera_key=config.camera_key,
@@ -337,10 +346,11 @@ def make_emma_pre_post_processors(
     input_steps = [
         steps.rename_observations,
         steps.add_batch_dim,
+        EmmaStashGripperStep(),
         steps.normalize,
-        EmmaClampActionStep(action_stats=action_stats),
+        EmmaClampActionStep(),
         pack,
         steps.to_device,
     ]
-    output_steps = [EmmaGripperPassthroughStep(action_stats=action_stats), steps.unnormalize, steps.to_cpu]
+    output_steps = [EmmaStashGripperStep(), steps.unnormalize, EmmaGripperPassthroughStep(), steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

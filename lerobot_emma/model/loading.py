@@ -11,7 +11,7 @@ import re
 from pathlib import Path
 
 import torch
-from huggingface_hub import snapshot_download, split_torch_state_dict_into_shards
+from huggingface_hub import hf_hub_download, snapshot_download, split_torch_state_dict_into_shards
 from safetensors import safe_open
 from safetensors.torch import save_file
 
@@ -23,16 +23,32 @@ STALE_KEY = re.compile(r"rotary_emb\.inv_freq$")
 REPO_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
 
 
-def resolve_checkpoint(name_or_path: str | Path, revision: str | None = None) -> Path:
-    """A local checkpoint folder, or the local snapshot of a Hub repo id (downloaded if needed)."""
+def _is_hub_id(name_or_path: str | Path) -> bool:
+    """False for a local folder, True for an `owner/name` repo id; anything else is refused."""
     path = Path(name_or_path).expanduser()
     if path.is_dir():
-        if not (path / "config.json").is_file():
-            raise ValueError(f"missing config.json in checkpoint folder {path}")
-        return path
+        return False
     if path.exists() or not REPO_ID.match(str(name_or_path)):
         raise ValueError(f"{name_or_path!s} is neither a checkpoint folder nor a Hub repo id (owner/name)")
-    return Path(snapshot_download(str(name_or_path), revision=revision, allow_patterns=HUB_FILES))
+    return True
+
+
+def resolve_checkpoint(name_or_path: str | Path, revision: str | None = None) -> Path:
+    """A local checkpoint folder, or the local snapshot of a Hub repo id (downloaded if needed)."""
+    if _is_hub_id(name_or_path):
+        return Path(snapshot_download(str(name_or_path), revision=revision, allow_patterns=HUB_FILES))
+    return checkpoint_file(name_or_path, "config.json").parent
+
+
+def checkpoint_file(name_or_path: str | Path, filename: str, revision: str | None = None) -> Path:
+    """One file of a checkpoint folder or Hub repo id; from the Hub only that file is downloaded, since
+    a snapshot would fetch every weight (14 GB for openvla-7b) to read a config or the tokenizer."""
+    if _is_hub_id(name_or_path):
+        return Path(hf_hub_download(str(name_or_path), filename, revision=revision))
+    file = Path(name_or_path).expanduser() / filename
+    if not file.is_file():
+        raise ValueError(f"missing {filename} in checkpoint folder {file.parent}")
+    return file
 
 
 def shard_files(folder: Path) -> list[Path]:

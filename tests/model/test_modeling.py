@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from lerobot_emma.model import OpenVLAConfig, OpenVLAModel, openvla_7b_config, tiny_config
+from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import insert_after
 
 DINO_ID = "vit_large_patch14_reg4_dinov2.lvd142m"
@@ -253,6 +254,30 @@ def test_repo_ids_go_to_the_hub(monkeypatch, tiny_model, tmp_path: Path):
     monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", fake_snapshot_download)
     OpenVLAModel.from_pretrained("declare-lab/Emma-X", revision="main")
     assert calls == [("declare-lab/Emma-X", "main", ["*.json", "*.safetensors", "tokenizer.model"])]
+
+
+def test_one_checkpoint_file_from_a_folder(tiny_model, tmp_path: Path):
+    tiny_model.save_pretrained(tmp_path)
+    assert checkpoint_file(tmp_path, "config.json") == tmp_path / "config.json"
+    with pytest.raises(ValueError, match=rf"missing tokenizer\.model in checkpoint folder {tmp_path}"):
+        checkpoint_file(tmp_path, "tokenizer.model")
+    with pytest.raises(ValueError, match="neither a checkpoint folder nor a Hub repo id"):
+        checkpoint_file(tmp_path / "absent" / "deeper", "config.json")
+
+
+def test_one_checkpoint_file_from_the_hub_is_all_that_is_downloaded(monkeypatch, tmp_path: Path):
+    """Offline: `hf_hub_download` is stubbed; a repo id asks it for the one file, never a snapshot."""
+    calls = []
+
+    def fake_hf_hub_download(repo_id, filename, revision=None):
+        calls.append((repo_id, filename, revision))
+        return str(tmp_path / filename)
+
+    monkeypatch.setattr("lerobot_emma.model.loading.hf_hub_download", fake_hf_hub_download)
+    monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", None)  # a call would fail
+    path = checkpoint_file("openvla/openvla-7b", "tokenizer.model", revision="main")
+    assert path == tmp_path / "tokenizer.model"
+    assert calls == [("openvla/openvla-7b", "tokenizer.model", "main")]
 
 
 def test_wrong_shapes_and_missing_files_are_refused(tiny_model, build_tiny, tmp_path: Path):

@@ -104,7 +104,7 @@ def test_an_hf_folder_export_with_a_dataset(
     steps = {re.sub(r"^.*_step_\d+_", "", name): state for name, state in pre.state_dict().items()}
     q99 = torch.as_tensor(emma_dataset.meta.stats["action"]["q99"]).float()
     torch.testing.assert_close(steps["normalizer_processor"]["action.q99"].float(), q99)
-    torch.testing.assert_close(steps["emma_clamp_action"]["q99"], q99)
+    assert set(steps) == {"normalizer_processor"}  # the Emma steps hold no statistics
 
 
 @pytest.mark.parametrize(

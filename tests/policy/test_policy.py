@@ -109,7 +109,7 @@ def test_save_and_reload_give_identical_actions(make_tiny, emma_dataset, tmp_pat
     torch.testing.assert_close(actions, expected)
     assert [r.problems for r in loaded.last_reasoning] == [r.problems for r in policy.last_reasoning]
     stats = loaded_pre.state_dict()
-    assert any("normalizer_processor" in k for k in stats) and any("emma_clamp_action" in k for k in stats)
+    assert any("normalizer_processor" in k for k in stats)
 
 
 def test_a_well_formed_generation_is_parsed_and_its_actions_executed(make_tiny, emma_dataset, monkeypatch):

@@ -1,12 +1,22 @@
-"""`make_emma_pre_post_processors` on a batch of the built sample dataset: shapes, prompt masking, clamp."""
+"""`make_emma_pre_post_processors` on a batch of the built sample dataset: shapes, prompt masking, clamp,
+the raw gripper around the (un)normaliser."""
 
 from __future__ import annotations
 
+import pytest
 import torch
-from lerobot.processor import PolicyProcessorPipeline
-from policy_fixtures import raw_batch
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor import (
+    NormalizerProcessorStep,
+    PolicyProcessorPipeline,
+    TransitionKey,
+    create_transition,
+)
+from policy_fixtures import raw_batch, tiny_config
 
 from lerobot_emma import schema
+from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma.model import tiny_config as backbone_tiny_config
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.processor_emma import (
     ACTION_MASK,
@@ -15,7 +25,12 @@ from lerobot_emma.processor_emma import (
     LABELS,
     PIXEL_VALUES,
     PROMPT_LENGTH,
+    RAW_GRIPPER,
+    EmmaClampActionStep,
     EmmaPackInputsStep,
+    EmmaStashGripperStep,
+    backbone_config,
+    make_emma_pre_post_processors,
 )
 from lerobot_emma.reasoning.cot import parse_generated
 
@@ -27,14 +42,21 @@ STANDARD_STEPS = {
 }
 
 
-def _registry_names(pipeline: PolicyProcessorPipeline) -> set[str]:
-    return {entry.get("registry_name") for entry in pipeline.get_config()["steps"]}
+def _registry_names(pipeline: PolicyProcessorPipeline) -> list[str]:
+    return [entry.get("registry_name") for entry in pipeline.get_config()["steps"]]
+
+
+def action_quantiles(dataset) -> tuple[torch.Tensor, torch.Tensor]:
+    stats = dataset.meta.stats["action"]
+    return torch.as_tensor(stats["q01"]).float(), torch.as_tensor(stats["q99"]).float()
 
 
 def test_pipelines_hold_the_standard_and_emma_steps(make_tiny):
     _, pre, post = make_tiny()
-    names = _registry_names(pre) | _registry_names(post)
-    assert STANDARD_STEPS | {"emma_clamp_action", "emma_pack_inputs", "emma_gripper_passthrough"} <= names
+    assert STANDARD_STEPS.issubset({*_registry_names(pre), *_registry_names(post)})
+    normalise = ["emma_stash_gripper", "normalizer_processor", "emma_clamp_action"]
+    unnormalise = ["emma_stash_gripper", "unnormalizer_processor", "emma_gripper_passthrough"]
+    assert _registry_names(pre)[2:5] == normalise and _registry_names(post)[:3] == unnormalise
 
 
 def test_emma_columns_are_not_normalised_inputs(make_tiny):
@@ -66,9 +88,82 @@ def test_training_batch_is_prompt_plus_target_with_prompt_masked(make_tiny, emma
 def test_action_is_clamped_with_the_raw_gripper(make_tiny, emma_dataset):
     _, pre, _ = make_tiny()
     raw = raw_batch(emma_dataset, list(range(0, 40, 4)))
-    action = pre(dict(raw))["action"]
-    assert action.abs().max() <= 1.0
+    batch = pre(dict(raw))
+    action = batch["action"]
+    assert action.abs().max() <= 1.0 and RAW_GRIPPER not in batch
     torch.testing.assert_close(action[:, 6], raw["action"][:, 6].clamp(-1, 1))
+
+
+def lerobot_train_overrides(config, stats) -> dict:
+    """The processor overrides `lerobot-train --policy.path` passes (lerobot/scripts/lerobot_train.py)."""
+    return {
+        "preprocessor_overrides": {
+            "device_processor": {"device": "cpu"},
+            "normalizer_processor": {
+                "features": {**config.input_features, **config.output_features},
+                "norm_map": config.normalization_mapping,
+                "stats": stats,
+            },
+            "rename_observations_processor": {"rename_map": {}},
+        },
+        "postprocessor_overrides": {
+            "unnormalizer_processor": {
+                "features": config.output_features,
+                "norm_map": config.normalization_mapping,
+                "stats": stats,
+            },
+        },
+    }
+
+
+def test_stats_free_processors_keep_the_raw_gripper_under_lerobot_train_stats(
+    make_tiny, emma_dataset, llama2_tokenizer_model, tmp_path
+):
+    """A base exported without --dataset.*: `lerobot-train` gives only the (un)normaliser statistics."""
+    for part in make_emma_pre_post_processors(tiny_config(llama2_tokenizer_model)):
+        part.save_pretrained(tmp_path)
+    config = make_tiny()[0].config  # the features `make_policy` takes from the dataset
+    stats = emma_dataset.meta.stats
+    pre, post = make_pre_post_processors(
+        config, pretrained_path=str(tmp_path), dataset_stats=stats, **lerobot_train_overrides(config, stats)
+    )
+    q01, q99 = action_quantiles(emma_dataset)
+    raw = raw_batch(emma_dataset, [0, 3])
+    raw["action"][:, 6] = torch.tensor([1.0, 0.0])
+    action = pre(dict(raw))["action"]
+    torch.testing.assert_close(action[:, 6], torch.tensor([1.0, 0.0]))
+    expected = (2 * (raw["action"] - q01) / (q99 - q01) - 1).clamp(-1, 1)
+    torch.testing.assert_close(action[:, :6], expected[:, :6])
+
+    predicted = torch.tensor([[0.5, -0.5, 0.0, 1.0, -1.0, 0.25, 1.0], [0.1, 0.2, -0.3, 0.4, 0.0, -1.0, 0.0]])
+    actions = post(predicted)
+    torch.testing.assert_close(actions[:, 6], predicted[:, 6])
+    torch.testing.assert_close(actions[:, :6], ((predicted + 1) * (q99 - q01) / 2 + q01)[:, :6])
+
+
+def test_action_chunks_keep_the_raw_gripper_both_ways(make_tiny, emma_dataset):
+    """(B, K, 7) actions: the gripper is the last dim's entry 6 in every step of the chunk."""
+    _, pre, post = make_tiny()
+    q01, q99 = action_quantiles(emma_dataset)
+    chunk = torch.rand(2, 4, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    chunk[..., 6] = torch.tensor([0.0, 1.0]).repeat(2, 2)
+    transition = create_transition(action=chunk)
+    kinds = EmmaStashGripperStep | NormalizerProcessorStep | EmmaClampActionStep
+    for step in [s for s in pre.steps if isinstance(s, kinds)]:
+        transition = step(transition)
+    normalised = transition[TransitionKey.ACTION]
+    assert RAW_GRIPPER not in transition[TransitionKey.COMPLEMENTARY_DATA]
+    torch.testing.assert_close(normalised[..., 6], chunk[..., 6])
+    expected = (2 * (chunk - q01) / (q99 - q01) - 1).clamp(-1, 1)
+    torch.testing.assert_close(normalised[..., :6], expected[..., :6])
+    actions = post(chunk)
+    torch.testing.assert_close(actions[..., 6], chunk[..., 6])
+    torch.testing.assert_close(actions[..., :6], ((chunk + 1) * (q99 - q01) / 2 + q01)[..., :6])
+
+
+def test_restoring_without_a_stash_is_refused():
+    with pytest.raises(KeyError, match="needs emma_stash_gripper"):
+        EmmaClampActionStep()(create_transition(action=torch.zeros(1, 7)))
 
 
 def test_gripper_pixel_reaches_the_prompt_on_the_224_grid(make_tiny, emma_dataset):
@@ -89,3 +184,21 @@ def test_pack_step_serialises_plain_values_only(make_tiny):
     config = step.get_config()
     assert all(isinstance(v, str | bool | int) for v in config.values())
     assert config["tokenizer_path"].endswith("tokenizer.model")
+
+
+def test_a_hub_backbone_fetches_only_its_config_and_tokenizer(monkeypatch, tmp_path):
+    """Offline: `hf_hub_download` is stubbed; no snapshot of the backbone's weights is downloaded."""
+    backbone_tiny_config().to_json_file(tmp_path / "config.json")
+    calls = []
+
+    def fake_hf_hub_download(repo_id, filename, revision=None):
+        calls.append((repo_id, filename, revision))
+        return str(tmp_path / filename)
+
+    monkeypatch.setattr("lerobot_emma.model.loading.hf_hub_download", fake_hf_hub_download)
+    monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", None)  # a call would fail
+    assert backbone_config("openvla/openvla-7b") == backbone_tiny_config()
+    tokenizer = EmmaConfig(backbone="openvla/openvla-7b").resolved_tokenizer_path()
+    assert tokenizer == str(tmp_path / "tokenizer.model")
+    repo = "openvla/openvla-7b"
+    assert calls == [(repo, "config.json", None), (repo, "tokenizer.model", None)]
