@@ -68,13 +68,25 @@ def _ablations(config: EmmaConfig) -> str:
 
 def _refresh(config: EmmaConfig) -> str:
     n = config.reasoning_refresh_steps
+    between = {"high_level": "MOVEMENT + POLICIES", "all_reasoning": "only the action ids"}[
+        config.reuse_scope
+    ]
     return {
         "every_step": "`every_step`: the full reasoning at every control step",
-        "every_n_steps": f"`every_n_steps`: the full reasoning every {n} steps, only MOVEMENT + POLICIES "
-        "regenerated in between",
+        "every_n_steps": f"`every_n_steps`: the full reasoning every {n} steps, {between} regenerated in "
+        "between",
         "until_segment_end": "`until_segment_end`: the full reasoning when the gripper comes within "
-        f"{config.segment_end_threshold_px:g} px of the predicted look-ahead pixel, or after {n} steps",
+        f"{config.segment_end_threshold_px:g} px of the predicted look-ahead pixel, or after {n} steps; "
+        f"{between} regenerated in between",
     }[config.reasoning_refresh]
+
+
+def _chunk(config: EmmaConfig) -> str:
+    trained = f"trained on {config.chunk_size} POLICIES group{'s' if config.chunk_size > 1 else ''} per step"
+    run = (
+        "every group executed, one per control step" if config.execute_action_chunk else "the first executed"
+    )
+    return f"{trained}; {run}"
 
 
 def _lora(config: EmmaConfig, peft: dict[str, Any] | None) -> str:
@@ -106,9 +118,7 @@ def emma_section(config: EmmaConfig, dataset_repo_id: str | None, peft: dict[str
         "Ablations": _ablations(config),
         "Gripper pixel in the prompt": f"`{config.gripper_source}`",
         "Reasoning refresh": _refresh(config),
-        "Action chunk": "every POLICIES group, one per control step"
-        if config.execute_action_chunk
-        else "the first POLICIES group of each plan",
+        "Action chunk": _chunk(config),
         "LoRA": _lora(config, peft),
         "Parameter dtype": f"`{config.dtype}`",
     }

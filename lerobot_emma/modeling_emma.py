@@ -11,11 +11,12 @@ gets a (B, 7) normalised action in [-1, 1], whatever the model writes.
 
 Reasoning reuse (`reasoning_refresh` other than `every_step`): each batch row (one env of a vectorised
 env) keeps the prefix of its last full generation: the high-level part, or with `reuse_scope=all_reasoning`
-everything before the actions. Between refreshes the prompt + that prefix is prefilled and only the rest
-(MOVEMENT + POLICIES, or POLICIES alone) is generated. The prefill is not shared across steps (no KV
-cache kept between `select_action` calls): the image changes every step and sits before the prompt, so
-every key/value after it changes too. With `execute_action_chunk` the later groups of the POLICIES block
-are queued per row and executed on the following calls before anything is generated again.
+everything before the first action id. Between refreshes the prompt + that prefix is prefilled and only the
+rest is generated: MOVEMENT + POLICIES, or just the 7 action ids (constrained, as the baseline). The
+prefill is not shared across steps (no KV cache kept between `select_action` calls): the image changes
+every step and sits before the prompt, so every key/value after it changes too. With
+`execute_action_chunk` the later groups of the POLICIES block are queued per row and executed on the
+following calls before anything is generated again.
 
 Checkpoints (`_save_pretrained` / `from_pretrained`): `model.safetensors` carries, in its metadata, what it
 holds and the backbone's architecture. A full checkpoint is loaded into a backbone built empty (meta
@@ -28,11 +29,12 @@ from `config.backbone` (for `tiny` a seeded random model, checked against a dige
 from __future__ import annotations
 
 import bisect
+import functools
 import hashlib
 import json
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -71,19 +73,18 @@ from lerobot_emma.reasoning.cot import (
     TAG_RE,
     ParsedReasoning,
     action_prefix_ids,
+    action_start,
     parse_generated,
     piece_table,
 )
 from lerobot_emma.reasoning.gripper_conventions import transform_gripper
 
 ACTION_DIM = 7
-# Per `reuse_scope`: the tags that open the regenerated part; everything before the first is reused.
+# `reuse_scope=high_level`: the tags that open the regenerated part; everything before the first is reused.
+# (`all_reasoning` reuses everything up to the first action id: `cot.action_start`.)
 REGENERATED_TAGS = {
-    "high_level": {
-        "emma_x": ("MOVEMENT", "POLICIES"),
-        "ecot": ("MOVE REASONING", "GRIPPER POSITION", "ACTION"),
-    },
-    "all_reasoning": {"emma_x": ("POLICIES",), "ecot": ("ACTION",)},
+    "emma_x": ("MOVEMENT", "POLICIES"),
+    "ecot": ("MOVE REASONING", "GRIPPER POSITION", "ACTION"),
 }
 TINY_SEED = 0  # seed of the tiny backbone's private RNG
 # The Llama decoder's linear layers (only the LLM has modules of these names).
@@ -106,20 +107,31 @@ class RowCache:
     queue: list[list[int]] = field(default_factory=list)  # action-id groups still to execute
 
 
-def reasoning_prefix(ids: list[int], tokenizer: Any, cot_format: str, scope: str = "high_level") -> list[int]:
-    """The generated ids before the first tag `scope` regenerates (`REGENERATED_TAGS`); [] without one.
+def reasoning_prefix(
+    ids: list[int],
+    tokenizer: Any,
+    action_tokenizer: ActionTokenizer,
+    cot_format: str,
+    scope: str = "high_level",
+) -> list[int]:
+    """The generated ids a reuse keeps (`reuse_scope`); [] when there is nothing to keep.
 
-    The cut is at the id holding the tag's first character, so an ECoT `▁MO` piece goes to the remainder.
-    The ids are kept as generated (never re-tokenised), so prompt + prefix is exactly what the model saw.
+    `high_level`: the ids before the first `REGENERATED_TAGS` tag, cut at the id holding the tag's first
+    character (so an ECoT `▁MO` piece goes to the remainder). `all_reasoning`: the ids before the first
+    action id, the action marker included, so a reuse decodes nothing but action ids. The ids are kept as
+    generated (never re-tokenised), so prompt + prefix is exactly what the model saw.
     """
-    if cot_format not in REGENERATED_TAGS[scope]:
+    if cot_format not in REGENERATED_TAGS:
         return []
+    if scope == "all_reasoning":
+        start = action_start(ids, tokenizer, action_tokenizer, cot_format)
+        return list(ids[:start]) if start else []
     table = piece_table(tokenizer)
     starts, text = [], ""
     for i in ids:
         starts.append(len(text))
         text += table[i] if 0 <= i < len(table) else ""
-    tags = REGENERATED_TAGS[scope][cot_format]
+    tags = REGENERATED_TAGS[cot_format]
     positions = [m.start(1) for m in TAG_RE[cot_format].finditer(text) if m.group(1) in tags]
     if not positions:
         return []
@@ -190,6 +202,7 @@ class EmmaPolicy(PreTrainedPolicy):
         self.config = config
         self.last_reasoning: list[ParsedReasoning] = []
         self.last_gripper_px: list[tuple[int, int] | None] = []  # the prompts' current pixel (224 grid)
+        self.last_refreshed: list[bool] = []  # whether the last step regenerated the whole reasoning
         self._cache: list[RowCache] = []
         if not defer_backbone:
             self._set_backbone(build_backbone(config))
@@ -227,7 +240,18 @@ class EmmaPolicy(PreTrainedPolicy):
         """Start of an episode: forget every row's cached reasoning, queued actions and last reasoning."""
         self.last_reasoning = []
         self.last_gripper_px = []
+        self.last_refreshed = []
         self._cache = []
+
+    @property
+    def last_info(self) -> dict[str, list[Any]]:
+        """The last step per row as plain values, for an env's `info`, a log line or JSON: the parsed
+        reasoning, whether it was regenerated in full, and the current gripper pixel of the prompt."""
+        return {
+            "reasoning": [asdict(parsed) for parsed in self.last_reasoning],
+            "refreshed": list(self.last_refreshed),
+            "gripper_px": list(self.last_gripper_px),
+        }
 
     # --- checkpoints and the Hub ------------------------------------------------------------------------
 
@@ -383,13 +407,19 @@ class EmmaPolicy(PreTrainedPolicy):
     def _split_stats(
         self, token_loss: Tensor, logits: Tensor, targets: Tensor, trained: Tensor, is_action: Tensor
     ) -> dict[str, float]:
-        """Action-token loss/accuracy and the reasoning (CoT) part, for logging."""
+        """Action-token loss/accuracy, the L1 of the decoded actions, and the reasoning (CoT) part, for
+        logging. The L1 is in the normalised [-1, 1] space, predicted ids decoded as the reference does
+        (a non-action id counts as an end bin)."""
         cot = trained & ~is_action
         with torch.no_grad():
-            correct = logits.argmax(-1) == targets
+            predicted = logits.argmax(-1)
+            correct = predicted == targets
+            decode = functools.partial(self.action_tokenizer.decode, strict=False)
+            l1 = (decode(predicted[is_action]) - decode(targets[is_action])).abs()
             return {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),
+                "action_l1": float(l1.mean()) if l1.numel() else float("nan"),
                 "action_accuracy": _masked_mean(correct.float(), is_action),
                 "cot_accuracy": _masked_mean(correct.float(), cot),
                 "n_target_tokens": float(trained.sum()),
@@ -432,6 +462,7 @@ class EmmaPolicy(PreTrainedPolicy):
         nothing is carried over)."""
         batch_size = len(batch[PROMPT_LENGTH])
         self.last_gripper_px = _current_pixels(batch, batch_size)
+        self.last_refreshed = [False] * batch_size
         if len(self._cache) != batch_size:
             self._cache = [RowCache() for _ in range(batch_size)]
             self.last_reasoning = [ParsedReasoning() for _ in range(batch_size)]
@@ -451,7 +482,7 @@ class EmmaPolicy(PreTrainedPolicy):
         plans = self._action_groups([parsed for _, parsed in results], pixel_values, prompts)
         for b, fresh, (ids, parsed) in zip(rows, refresh, results, strict=True):
             self._update_cache(self._cache[b], fresh, ids, parsed)
-            self.last_reasoning[b] = parsed
+            self.last_reasoning[b], self.last_refreshed[b] = parsed, fresh
             logger.debug("emma reasoning[%d] (refreshed=%s): %s", b, fresh, parsed)
         return plans
 
@@ -471,7 +502,9 @@ class EmmaPolicy(PreTrainedPolicy):
             return
         reuse = self.config.reasoning_refresh != "every_step"
         cot_format, scope = self.config.cot_format, self.config.reuse_scope
-        row.prefix = reasoning_prefix(ids, self.tokenizer, cot_format, scope) if reuse else []
+        row.prefix = (
+            reasoning_prefix(ids, self.tokenizer, self.action_tokenizer, cot_format, scope) if reuse else []
+        )
         row.lookahead_px, row.age = parsed.gripper_next, 1
 
     def _action_groups(
@@ -496,13 +529,16 @@ class EmmaPolicy(PreTrainedPolicy):
         """Per row: the generated ids (reused prefix + new) and their parse; never raises on the output.
 
         Rows with and without a reused prefix are generated apart, because their token budgets differ:
-        `max_new_tokens` bounds the whole reasoning, reused prefix included.
+        `max_new_tokens` bounds the whole reasoning, reused prefix included. A reuse of the whole reasoning
+        that executes one group decodes only its 7 action ids, as the OpenVLA baseline does.
         """
+        actions_only = self.config.reuse_scope == "all_reasoning" and not self.config.execute_action_chunk
         results: list[tuple[list[int], ParsedReasoning]] = [([], ParsedReasoning())] * len(prompts)
         for reuse in (False, True):
             rows = [i for i, prefix in enumerate(prefixes) if bool(prefix) == reuse]
             if rows:
-                generated = self._continue(
+                generate = self._continue_actions if reuse and actions_only else self._continue
+                generated = generate(
                     pixel_values[rows], [prompts[i] for i in rows], [prefixes[i] for i in rows]
                 )
                 for i, result in zip(rows, generated, strict=True):
@@ -513,26 +549,35 @@ class EmmaPolicy(PreTrainedPolicy):
         self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]
     ) -> list[tuple[list[int], ParsedReasoning]]:
         """Greedy continuation of prompt + prefix per row (one batched call), parsed with the prefix."""
-        inputs = [
-            torch.cat([p.cpu(), torch.as_tensor(x, dtype=torch.long)])
-            for p, x in zip(prompts, prefixes, strict=True)
-        ]
+        inputs = _joined(prompts, prefixes)
         budget = self.model.config.llm_max_length - self.model.num_patches - max(len(i) for i in inputs)
         wanted = self.config.max_new_tokens - max(len(x) for x in prefixes)
         out = greedy_generate(self.model, pixel_values, inputs, max(1, min(wanted, budget)))
-        eos = self.tokenizer.eos_token_id
-        results = []
-        for prefix, seq, done in zip(prefixes, out.sequences, out.finished.tolist(), strict=True):
-            ids = [*prefix, *seq.tolist()]
-            parsed = parse_generated(
-                [*ids, *([eos] if done else [])],
-                self.tokenizer,
-                self.action_tokenizer,
-                self.config.cot_format,
-                self.config.ablations,
-            )
-            results.append((ids, parsed))
-        return results
+        return [
+            self._parsed([*prefix, *seq.tolist()], ended)
+            for prefix, seq, ended in zip(prefixes, out.sequences, out.finished.tolist(), strict=True)
+        ]
+
+    def _continue_actions(
+        self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]
+    ) -> list[tuple[list[int], ParsedReasoning]]:
+        """7 action ids after prompt + a prefix that ends at the action marker (decoding restricted to the
+        action ids), parsed with the prefix as a finished output: the one group wanted is complete."""
+        ids = generate_action_ids(
+            self.model, pixel_values, _joined(prompts, prefixes), self.action_tokenizer, ACTION_DIM
+        )
+        return [
+            self._parsed([*prefix, *row], True) for prefix, row in zip(prefixes, ids.tolist(), strict=True)
+        ]
+
+    def _parsed(self, ids: list[int], ended: bool) -> tuple[list[int], ParsedReasoning]:
+        """The ids and their parse (an EOS is appended when the row ended)."""
+        eos = [self.tokenizer.eos_token_id] if ended else []
+        cfg = self.config
+        parsed = parse_generated(
+            [*ids, *eos], self.tokenizer, self.action_tokenizer, cfg.cot_format, cfg.ablations
+        )
+        return ids, parsed
 
     def _forced_actions(self, pixel_values: Tensor, prompts: list[Tensor]) -> Tensor:
         """Constrained action decoding after the prompt + the action marker (`POLICIES:\\n` / `ACTION: `)."""
@@ -545,6 +590,14 @@ class EmmaPolicy(PreTrainedPolicy):
         env's convention (`gripper_transform`; the postprocessor leaves the gripper as it is)."""
         values = transform_gripper(self.action_tokenizer.decode(ids.cpu()), self.config.gripper_transform)
         return values.to(self.model.device, torch.float32)
+
+
+def _joined(prompts: list[Tensor], prefixes: list[list[int]]) -> list[Tensor]:
+    """Per row: prompt ids + reused prefix ids, on the CPU."""
+    return [
+        torch.cat([p.cpu(), torch.as_tensor(x, dtype=torch.long)])
+        for p, x in zip(prompts, prefixes, strict=True)
+    ]
 
 
 def _current_pixels(batch: dict[str, Any], batch_size: int) -> list[tuple[int, int] | None]:

@@ -455,13 +455,28 @@ def _marker_index(ids: list[int], table: tuple[str, ...], cot_format: str) -> in
     starts, text = [], ""
     for i in ids:
         starts.append(len(text))
-        text += table[i]
+        text += table[i] if 0 <= i < len(table) else ""
     match = next(
         (m for m in TAG_RE[cot_format].finditer(text) if m.group(1) == _ACTION_MARKER[cot_format]), None
     )
     if match is None:
         return None
     return next((k for k, start in enumerate(starts) if start >= match.end()), len(ids))
+
+
+def action_start(
+    ids: Sequence[int], tokenizer: Any, action_tokenizer: ActionTokenizer, cot_format: str
+) -> int | None:
+    """Index of the first action id after the action marker (`POLICIES:` / `ACTION:`) in generated ids,
+    None without one: what precedes it is the whole reasoning plus the marker, where action decoding
+    resumes (an all-reasoning reuse)."""
+    _check_format(cot_format)
+    ids = list(ids)
+    marker = _marker_index(ids, piece_table(tokenizer), cot_format)
+    if marker is None:
+        return None
+    first, last = action_tokenizer.first_id, action_tokenizer.last_id
+    return next((k for k in range(marker, len(ids)) if first <= ids[k] <= last), None)
 
 
 def _is_group(ids: list[int], action_tokenizer: ActionTokenizer) -> bool:

@@ -30,6 +30,8 @@ def test_the_card_states_the_emma_settings(make_tiny, emma_dataset):
         reasoning_refresh="until_segment_end",
         reasoning_refresh_steps=3,
         segment_end_threshold_px=12.0,
+        reuse_scope="all_reasoning",
+        chunk_size=4,
         execute_action_chunk=True,
         lora_rank=32,
         dtype="bfloat16",
@@ -44,7 +46,10 @@ def test_the_card_states_the_emma_settings(make_tiny, emma_dataset):
     assert "within 12 px" in row(card, "Reasoning refresh") and "after 3 steps" in row(
         card, "Reasoning refresh"
     )
-    assert row(card, "Action chunk") == "every POLICIES group, one per control step"
+    assert row(card, "Action chunk") == (
+        "trained on 4 POLICIES groups per step; every group executed, one per control step"
+    )
+    assert row(card, "Reasoning refresh").endswith("only the action ids regenerated in between")
     assert row(card, "LoRA").startswith("internal LoRA: r=32, alpha=16, dropout=0, targets `llm`")
     assert row(card, "Parameter dtype") == "`bfloat16`"
     assert EMMA_X_PAPER in card.text and OPENVLA_PAPER in card.text
@@ -77,6 +82,7 @@ def test_a_peft_card_names_the_adapters_and_their_base(llama2_tokenizer_model):
     assert row(card, "Chain-of-thought format").startswith("`openvla`: none")
     assert row(card, "Ablations") == "none (the full chain of thought)"
     assert row(card, "Reasoning refresh").startswith("`every_step`")
+    assert row(card, "Action chunk") == "trained on 1 POLICIES group per step; the first executed"
     assert "| Training steps | 20 |" in card.text
     assert card.data.base_model is None
 

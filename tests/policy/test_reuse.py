@@ -6,6 +6,8 @@ reused), continuing whatever prompt (+ reused prefix) it is given and recording 
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from policy_fixtures import raw_batch
@@ -15,6 +17,7 @@ from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.generation import GenerationOutput
 from lerobot_emma.modeling_emma import EmmaPolicy, reasoning_prefix
 from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
+from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import CotFields, bins_to_ids, build_target
 
 INDICES = [0, 3, 7, 12]
@@ -36,6 +39,11 @@ class ScriptedGeneration:
             row = next(r for r in self.rows if r[: len(ids)] == ids)
             out.append(torch.tensor(row[len(ids) :][:max_new_tokens], dtype=torch.long))
         return GenerationOutput(out, torch.ones(len(out), dtype=torch.bool))
+
+    def actions(self, model, pixel_values, prompts, action_tokenizer, action_dim=7) -> torch.Tensor:
+        """Stands in for `generate_action_ids`: the next `action_dim` scripted ids."""
+        out = self(model, pixel_values, prompts, action_dim)
+        return torch.stack(out.sequences)
 
 
 def _policy(make_tiny, **overrides) -> tuple[EmmaPolicy, object, object]:
@@ -64,9 +72,12 @@ def _target_rows(batch: dict) -> tuple[list[list[int]], list[list[int]]]:
     return full, prompts
 
 
-def _scripted(monkeypatch, rows: list[list[int]]) -> ScriptedGeneration:
+def _scripted(monkeypatch, rows: list[list[int]], actions: bool = False) -> ScriptedGeneration:
+    """Script `greedy_generate` (and with `actions` the constrained `generate_action_ids` too)."""
     fake = ScriptedGeneration(rows)
     monkeypatch.setattr(modeling_emma, "greedy_generate", fake)
+    if actions:
+        monkeypatch.setattr(modeling_emma, "generate_action_ids", fake.actions)
     return fake
 
 
@@ -89,38 +100,74 @@ def test_every_n_steps_refreshes_every_n_and_reuses_the_prefix_in_between(
     batch = _batch(pre, emma_dataset)
     full, prompts = _target_rows(batch)
     fake = _scripted(monkeypatch, full)
+    refreshed = []
     for _ in range(7):
         actions = _step(policy, batch)
         assert (actions - batch["action"]).abs().max() <= 2 / 255
         assert all(r.complete for r in policy.last_reasoning), [r.problems for r in policy.last_reasoning]
+        info = json.loads(json.dumps(policy.last_info))  # plain values only
+        assert info["reasoning"][0]["subtask"] == policy.last_reasoning[0].subtask
+        refreshed.append(info["refreshed"])
     assert [_is_full(call, prompts) for call in fake.calls] == [True, False, False, True, False, False, True]
+    assert refreshed == [[full] * len(INDICES) for full in (True, False, False, True, False, False, True)]
     tokenizer = policy.tokenizer
     for b, (row, prompt) in enumerate(zip(full, prompts, strict=True)):
         reused = fake.calls[1][b][len(prompt) :]
-        assert reused == reasoning_prefix(row[len(prompt) :], tokenizer, "emma_x") and reused
+        assert reused == reasoning_prefix(row[len(prompt) :], tokenizer, policy.action_tokenizer, "emma_x")
+        assert reused
         text = tokenizer.decode(reused)
         assert "SUBTASK:" in text and "NEXT GRIPPER: [56, 56]" in text and "MOVEMENT" not in text
         assert tokenizer.decode(row[len(prompt) + len(reused) :]).startswith("MOVEMENT:")
 
 
-def test_all_reasoning_scope_regenerates_only_the_actions(make_tiny, emma_dataset, monkeypatch):
+def test_all_reasoning_scope_decodes_only_the_action_ids(make_tiny, emma_dataset, monkeypatch):
     policy, pre, _ = _policy(
         make_tiny, reasoning_refresh="every_n_steps", reasoning_refresh_steps=2, reuse_scope="all_reasoning"
     )
     batch = _batch(pre, emma_dataset, [0, 3])
     full, prompts = _target_rows(batch)
-    fake = _scripted(monkeypatch, full)
+    fake = _scripted(monkeypatch, full, actions=True)
+    greedy = []  # the prompts `greedy_generate` saw
+
+    def free(model, pixel_values, inputs, *args, **kwargs):
+        greedy.append([torch.as_tensor(p).tolist() for p in inputs])
+        return fake(model, pixel_values, inputs, *args, **kwargs)
+
+    monkeypatch.setattr(modeling_emma, "greedy_generate", free)
     for _ in range(3):
         actions = _step(policy, batch)
         assert (actions - batch["action"]).abs().max() <= 2 / 255
+        assert all(r.complete for r in policy.last_reasoning), [r.problems for r in policy.last_reasoning]
     assert [_is_full(call, prompts) for call in fake.calls] == [True, False, True]
-    tokenizer = policy.tokenizer
+    assert greedy == [prompts, prompts]  # the reuse (call 1) went through the constrained action decode
+    tokenizer, first = policy.tokenizer, policy.action_tokenizer.first_id
     for b, (row, prompt) in enumerate(zip(full, prompts, strict=True)):
         reused = fake.calls[1][b][len(prompt) :]
-        assert reused == reasoning_prefix(row[len(prompt) :], tokenizer, "emma_x", "all_reasoning")
-        assert "MOVEMENT:" in tokenizer.decode(reused) and "POLICIES" not in tokenizer.decode(reused)
-        assert tokenizer.decode(row[len(prompt) + len(reused) :]).startswith("POLICIES:")
+        assert reused == reasoning_prefix(
+            row[len(prompt) :], tokenizer, policy.action_tokenizer, "emma_x", "all_reasoning"
+        )
+        assert "MOVEMENT:" in tokenizer.decode(reused) and tokenizer.decode(reused).rstrip().endswith(
+            "POLICIES:"
+        )
+        assert all(i >= first for i in row[len(prompt) + len(reused) :][:7])
     assert policy.last_gripper_px == [(168, 168), (167, 167)]  # 0.75 * 224 (- 1 px for row 1)
+
+
+def test_all_reasoning_with_action_chunks_generates_the_groups_freely(make_tiny, emma_dataset, monkeypatch):
+    """A chunk needs `;` between groups, which the action-only decode cannot write."""
+    policy, pre, _ = _policy(
+        make_tiny,
+        reasoning_refresh="every_n_steps",
+        reuse_scope="all_reasoning",
+        execute_action_chunk=True,
+    )
+    batch = _batch(pre, emma_dataset, [0])
+    _, prompts = _target_rows(batch)
+    fake = _scripted(monkeypatch, _chunk_rows(policy, prompts, [2]))
+    for _ in range(4):
+        _step(policy, batch)
+    assert len(fake.calls) == 2 and len(fake.calls[1][0]) > len(prompts[0])  # refresh, then a reuse
+    assert len(policy.last_reasoning[0].actions) == 2
 
 
 def test_until_segment_end_refreshes_when_the_lookahead_is_reached(make_tiny, emma_dataset, monkeypatch):
@@ -245,25 +292,28 @@ def test_reasoning_prefix_cuts_before_the_low_level_tags(llama2_tokenizer_model)
     from lerobot_emma.processor_emma import cached_tokenizer
 
     tokenizer = cached_tokenizer(str(llama2_tokenizer_model))
+    actions = ActionTokenizer(vocab_size=tokenizer.vocab_size)
+
+    def prefix_of(ids: list[int], cot_format: str, scope: str = "high_level") -> list[int]:
+        return reasoning_prefix(ids, tokenizer, actions, cot_format, scope)
+
     ecot = (
         " pick. PLAN: go. SUBTASK REASONING: a. SUBTASK: b. MOVE REASONING: c. MOVE: d."
         " GRIPPER POSITION: [1, 2]"
     )
     ids = tokenizer(ecot, add_special_tokens=False)["input_ids"]
-    prefix = reasoning_prefix(ids, tokenizer, "ecot")
+    prefix = prefix_of(ids, "ecot")
     assert tokenizer.decode(prefix).endswith("SUBTASK: b.") and ids[len(prefix) :][:1]
     assert tokenizer.decode(ids[len(prefix) :]).startswith("MOVE REASONING:")
     no_move = ecot.split(" MOVE REASONING")[0] + " GRIPPER POSITION: [1, 2]"
     ids = tokenizer(no_move, add_special_tokens=False)["input_ids"]
-    assert tokenizer.decode(ids[len(reasoning_prefix(ids, tokenizer, "ecot")) :]).startswith("GRIPPER")
-    assert reasoning_prefix(ids, tokenizer, "openvla") == []
-    actions_only = reasoning_prefix(ids + tokenizer(" ACTION: ", add_special_tokens=False)["input_ids"],
-                                    tokenizer, "ecot", "all_reasoning")  # fmt: skip
-    assert tokenizer.decode(actions_only).endswith("GRIPPER POSITION: [1, 2]")
-    assert (
-        reasoning_prefix(tokenizer("no tags", add_special_tokens=False)["input_ids"], tokenizer, "emma_x")
-        == []
-    )
+    assert tokenizer.decode(ids[len(prefix_of(ids, "ecot")) :]).startswith("GRIPPER")
+    assert prefix_of(ids, "openvla") == []
+    marked = ids + tokenizer(" ACTION:", add_special_tokens=False)["input_ids"]
+    assert prefix_of(marked, "ecot", "all_reasoning") == []  # no action id yet: nothing to resume from
+    action_ids = [actions.last_id - b for b in (1, 2, 3, 4, 5, 6, 7)]
+    assert prefix_of(marked + action_ids, "ecot", "all_reasoning") == marked
+    assert prefix_of(tokenizer("no tags", add_special_tokens=False)["input_ids"], "emma_x") == []
 
 
 @pytest.mark.parametrize(
