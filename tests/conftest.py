@@ -37,3 +37,18 @@ def llama2_tokenizer_model(shared_dir: Path) -> Path:
 @pytest.fixture(scope="session")
 def maniskill_assets(shared_dir: Path) -> Path:
     return _require(shared_dir / "data" / "maniskill_bridge_assets")
+
+
+@pytest.fixture
+def hub_file_downloads(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[str, str, str | None]]:
+    """Offline stand-in for single-file Hub downloads: `hf_hub_download` records (repo, file, revision)
+    and answers `tmp_path / file`; a snapshot download would fail the test."""
+    calls: list[tuple[str, str, str | None]] = []
+
+    def fake_hf_hub_download(repo_id: str, filename: str, revision: str | None = None) -> str:
+        calls.append((repo_id, filename, revision))
+        return str(tmp_path / filename)
+
+    monkeypatch.setattr("lerobot_emma.model.loading.hf_hub_download", fake_hf_hub_download)
+    monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", None)
+    return calls

@@ -265,19 +265,11 @@ def test_one_checkpoint_file_from_a_folder(tiny_model, tmp_path: Path):
         checkpoint_file(tmp_path / "absent" / "deeper", "config.json")
 
 
-def test_one_checkpoint_file_from_the_hub_is_all_that_is_downloaded(monkeypatch, tmp_path: Path):
-    """Offline: `hf_hub_download` is stubbed; a repo id asks it for the one file, never a snapshot."""
-    calls = []
-
-    def fake_hf_hub_download(repo_id, filename, revision=None):
-        calls.append((repo_id, filename, revision))
-        return str(tmp_path / filename)
-
-    monkeypatch.setattr("lerobot_emma.model.loading.hf_hub_download", fake_hf_hub_download)
-    monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", None)  # a call would fail
+def test_one_checkpoint_file_from_the_hub_is_all_that_is_downloaded(hub_file_downloads, tmp_path: Path):
+    """Offline (`hub_file_downloads`): a repo id asks for the one file, never a snapshot."""
     path = checkpoint_file("openvla/openvla-7b", "tokenizer.model", revision="main")
     assert path == tmp_path / "tokenizer.model"
-    assert calls == [("openvla/openvla-7b", "tokenizer.model", "main")]
+    assert hub_file_downloads == [("openvla/openvla-7b", "tokenizer.model", "main")]
 
 
 def test_wrong_shapes_and_missing_files_are_refused(tiny_model, build_tiny, tmp_path: Path):

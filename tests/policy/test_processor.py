@@ -186,19 +186,11 @@ def test_pack_step_serialises_plain_values_only(make_tiny):
     assert config["tokenizer_path"].endswith("tokenizer.model")
 
 
-def test_a_hub_backbone_fetches_only_its_config_and_tokenizer(monkeypatch, tmp_path):
-    """Offline: `hf_hub_download` is stubbed; no snapshot of the backbone's weights is downloaded."""
+def test_a_hub_backbone_fetches_only_its_config_and_tokenizer(hub_file_downloads, tmp_path):
+    """Offline (`hub_file_downloads`): no snapshot of the backbone's weights is downloaded."""
     backbone_tiny_config().to_json_file(tmp_path / "config.json")
-    calls = []
-
-    def fake_hf_hub_download(repo_id, filename, revision=None):
-        calls.append((repo_id, filename, revision))
-        return str(tmp_path / filename)
-
-    monkeypatch.setattr("lerobot_emma.model.loading.hf_hub_download", fake_hf_hub_download)
-    monkeypatch.setattr("lerobot_emma.model.loading.snapshot_download", None)  # a call would fail
     assert backbone_config("openvla/openvla-7b") == backbone_tiny_config()
     tokenizer = EmmaConfig(backbone="openvla/openvla-7b").resolved_tokenizer_path()
     assert tokenizer == str(tmp_path / "tokenizer.model")
     repo = "openvla/openvla-7b"
-    assert calls == [(repo, "config.json", None), (repo, "tokenizer.model", None)]
+    assert hub_file_downloads == [(repo, "config.json", None), (repo, "tokenizer.model", None)]
