@@ -65,6 +65,10 @@ def test_lerobot_eval_runs_an_episode_and_writes_a_video(
     output = tmp_path / "eval"
     flags = [f"--policy.path={tiny_checkpoint}", *EVAL_FLAGS, f"--output_dir={output}"]
     flags += ["--eval.batch_size=1", "--eval.use_async_envs=false"]
+    flags += [
+        "--policy.reasoning_refresh=until_segment_end",
+        "--policy.reuse_scope=all_reasoning",
+    ]  # README's
     run_module("lerobot.scripts.lerobot_eval", flags, shared_dir, tmp_path)  # what `lerobot-eval` runs
     info = json.loads((output / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
