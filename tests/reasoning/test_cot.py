@@ -317,7 +317,7 @@ def _fields(draw) -> CotFields:
     )
 
 
-@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(fields=_fields(), cot_format=st.sampled_from(COT_FORMATS), flags=st.tuples(*[st.booleans()] * 3))
 def test_well_formed_output_round_trips(tok, fields, cot_format, flags):
     _check_round_trip(tok, _fields_for(cot_format, fields), cot_format, Ablations(*flags))
