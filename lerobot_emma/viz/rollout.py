@@ -39,6 +39,9 @@ class RolloutTrace:
     frames: list[np.ndarray] = field(default_factory=list)
     reasoning: list[ParsedReasoning | None] = field(default_factory=list)
     gripper_px: list[np.ndarray] = field(default_factory=list)  # image fractions the prompt used, NaN = none
+    refreshed: list[bool | None] = field(
+        default_factory=list
+    )  # reasoning regenerated in full (None: unknown)
 
     def on_render(self, env: Any) -> None:
         """`render_callback`: the first sub-env's frame."""
@@ -50,6 +53,7 @@ class RolloutTrace:
         self.reasoning.append(copy.deepcopy(rows[0]))
         pixels = getattr(policy, "last_gripper_px", None) or [None]
         self.gripper_px.append(NO_PIXEL if pixels[0] is None else np.asarray(pixels[0], float) / EMMA_GRID)
+        self.refreshed.append((getattr(policy, "last_refreshed", None) or [None])[0])
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,7 @@ class RolloutStep:
     reasoning: ParsedReasoning | None
     action: np.ndarray  # (7,) as sent to the env
     gripper_px: np.ndarray  # (2,) image fractions of the current gripper, NaN = unknown
+    refreshed: bool | None = None  # the reasoning was regenerated this step (False: reused), None = unknown
 
 
 def lookahead_fraction(reasoning: ParsedReasoning | None) -> np.ndarray:
@@ -80,6 +85,8 @@ def step_caption(step: RolloutStep, task: str) -> list[str]:
         f"Movement: {said.movement or said.move or '-'}",
         f"Action: {action}",
     ]
+    if step.refreshed is not None and (said.subtask or said.plan):
+        parts.append("Reasoning: " + ("regenerated" if step.refreshed else "reused from an earlier step"))
     if not said.complete and said.problems:
         parts.append("Unparsed: " + "; ".join(said.problems[:2]))
     return parts
@@ -112,7 +119,7 @@ def trace_steps(trace: RolloutTrace, data: dict[str, Any]) -> list[RolloutStep]:
     done = data["done"][0].numpy()
     n_steps = int(np.argmax(done)) + 1 if done.any() else len(actions)
     return [
-        RolloutStep(trace.frames[t], trace.reasoning[t], actions[t], trace.gripper_px[t])
+        RolloutStep(trace.frames[t], trace.reasoning[t], actions[t], trace.gripper_px[t], trace.refreshed[t])
         for t in range(n_steps)
     ]
 
@@ -170,6 +177,7 @@ def write_rollout(
         "steps": len(steps),
         "video": video.name,
         "reasoning": [reasoning_record(s.reasoning) for s in steps],
+        "refreshed": [s.refreshed for s in steps],
         "actions": [s.action.round(5).tolist() for s in steps],
     }
 

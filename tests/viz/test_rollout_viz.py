@@ -22,7 +22,7 @@ from PIL import Image
 
 from lerobot_emma.reasoning.cot import ParsedReasoning
 from lerobot_emma.viz.overlay import LOOKAHEAD_COLOUR, segment_colour
-from lerobot_emma.viz.rollout import run_episode, save_summary, write_rollout
+from lerobot_emma.viz.rollout import run_episode, save_summary, step_caption, write_rollout
 
 TASK = "put carrot on plate"
 STEPS = 4  # the env succeeds after this many steps
@@ -67,6 +67,7 @@ class ScriptedPolicy(torch.nn.Module):
         self.calls = 0
         self.last_reasoning: list[ParsedReasoning] = []
         self.last_gripper_px: list[tuple[int, int] | None] = []
+        self.last_refreshed: list[bool] = []
 
     def reset(self) -> None:
         self.calls = 0
@@ -82,6 +83,7 @@ class ScriptedPolicy(torch.nn.Module):
             )
         ]
         self.last_gripper_px = [(28, 168)]
+        self.last_refreshed = [self.calls % 2 == 0]  # regenerated every other step
         self.calls += 1
         return torch.full((1, 7), 0.25)
 
@@ -118,6 +120,9 @@ def test_rollout_frames_show_what_the_policy_said(tmp_path: Path):
     record = write_rollout(steps, success, task, tmp_path, episode=0, size=SIZE, fps=5)
     assert record["success"] and record["steps"] == STEPS
     assert record["reasoning"][2]["gripper_next"] == (112, 112)
+    assert record["refreshed"] == [True, False, True, False]
+    assert "Reasoning: reused from an earlier step" in step_caption(steps[1], task)
+    assert "Reasoning: regenerated" in step_caption(steps[2], task)
     with av.open(str(tmp_path / "rollout_episode0.mp4")) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     assert len(frames) == STEPS and frames[0].shape[1] == SIZE
