@@ -61,7 +61,8 @@ class ExportConfig:
     output_dir: Path | None = None
     # Write into a non-empty --output_dir, replacing the files of an earlier export.
     overwrite: bool = False
-    # The dataset whose features and statistics the checkpoint gets: the one you will fine-tune on.
+    # Optional: the dataset whose features and statistics the checkpoint gets (the one you will fine-tune
+    # on); without it `lerobot-train --policy.path` fills both in from its own dataset.
     dataset: ExportDatasetConfig = field(default_factory=ExportDatasetConfig)
     # Other policy fields written to config.json, e.g. --policy.dtype=float32 (the saved weights' dtype)
     # or --policy.cot_format=openvla; `lerobot-train --policy.path=... --policy.<field>=...` can still

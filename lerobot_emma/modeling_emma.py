@@ -28,8 +28,6 @@ from `config.backbone` (for `tiny` a seeded random model, checked against a dige
 
 from __future__ import annotations
 
-import bisect
-import functools
 import hashlib
 import json
 import logging
@@ -70,12 +68,12 @@ from lerobot_emma.processor_emma import (
 )
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import (
-    TAG_RE,
     ParsedReasoning,
     action_prefix_ids,
     action_start,
+    bins_to_ids,
     parse_generated,
-    piece_table,
+    tag_start,
 )
 from lerobot_emma.reasoning.gripper_conventions import transform_gripper
 
@@ -124,18 +122,10 @@ def reasoning_prefix(
     if cot_format not in REGENERATED_TAGS:
         return []
     if scope == "all_reasoning":
-        start = action_start(ids, tokenizer, action_tokenizer, cot_format)
-        return list(ids[:start]) if start else []
-    table = piece_table(tokenizer)
-    starts, text = [], ""
-    for i in ids:
-        starts.append(len(text))
-        text += table[i] if 0 <= i < len(table) else ""
-    tags = REGENERATED_TAGS[cot_format]
-    positions = [m.start(1) for m in TAG_RE[cot_format].finditer(text) if m.group(1) in tags]
-    if not positions:
-        return []
-    return list(ids[: bisect.bisect_right(starts, min(positions)) - 1])
+        cut = action_start(ids, tokenizer, action_tokenizer, cot_format)
+    else:
+        cut = tag_start(ids, tokenizer, cot_format, REGENERATED_TAGS[cot_format])
+    return list(ids[:cut]) if cut else []
 
 
 def build_backbone(config: EmmaConfig) -> OpenVLAModel:
@@ -414,8 +404,8 @@ class EmmaPolicy(PreTrainedPolicy):
         with torch.no_grad():
             predicted = logits.argmax(-1)
             correct = predicted == targets
-            decode = functools.partial(self.action_tokenizer.decode, strict=False)
-            l1 = (decode(predicted[is_action]) - decode(targets[is_action])).abs()
+            decode = self.action_tokenizer.decode
+            l1 = (decode(predicted[is_action], strict=False) - decode(targets[is_action], strict=False)).abs()
             return {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),
@@ -512,16 +502,13 @@ class EmmaPolicy(PreTrainedPolicy):
     ) -> list[list[list[int]]]:
         """Parsed bins -> action-id groups; rows without one get the forced-prefix constrained decode."""
         keep = None if self.config.execute_action_chunk else 1
-        plans = [[self._bins_to_ids(g) for g in p.actions[:keep]] for p in parsed]
+        plans = [[bins_to_ids(g, self.action_tokenizer) for g in p.actions[:keep]] for p in parsed]
         failed = [i for i, groups in enumerate(plans) if not groups]
         if failed:
             forced = self._forced_actions(pixel_values[failed], [prompts[i] for i in failed])
             for i, ids in zip(failed, forced.tolist(), strict=True):
                 plans[i] = [ids]
         return plans
-
-    def _bins_to_ids(self, bins: list[int]) -> list[int]:
-        return [self.action_tokenizer.last_id - v for v in bins]
 
     def _reason(
         self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]

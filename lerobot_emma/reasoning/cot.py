@@ -21,6 +21,7 @@ minus one), so bin 0 is the lowest value (-1) and bin 255 the highest.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import operator
 import re
@@ -448,20 +449,37 @@ def _clean_ids(ids: Sequence[int], tokenizer: Any) -> tuple[list[int], bool, lis
     return clean, False, [f"dropped {dropped} invalid or special ids"] if dropped else []
 
 
-def _marker_index(ids: list[int], table: tuple[str, ...], cot_format: str) -> int | None:
-    """Index of the first id after the action marker (`POLICIES:` / `ACTION:`), or None without one."""
-    if cot_format == "openvla":
-        return 0
+def _offsets(ids: Sequence[int], table: tuple[str, ...]) -> tuple[list[int], str]:
+    """The pieces' text (for locating tags) and where each id's piece starts in it; unknown ids add ''."""
     starts, text = [], ""
     for i in ids:
         starts.append(len(text))
         text += table[i] if 0 <= i < len(table) else ""
+    return starts, text
+
+
+def _marker_index(ids: list[int], table: tuple[str, ...], cot_format: str) -> int | None:
+    """Index of the first id after the action marker (`POLICIES:` / `ACTION:`), or None without one."""
+    if cot_format == "openvla":
+        return 0
+    starts, text = _offsets(ids, table)
     match = next(
         (m for m in TAG_RE[cot_format].finditer(text) if m.group(1) == _ACTION_MARKER[cot_format]), None
     )
     if match is None:
         return None
     return next((k for k, start in enumerate(starts) if start >= match.end()), len(ids))
+
+
+def tag_start(ids: Sequence[int], tokenizer: Any, cot_format: str, tags: Sequence[str]) -> int | None:
+    """Index of the id holding the first character of the first of `tags` in generated ids (so an ECoT
+    `▁MO` piece counts as the tag's), None when none of them occurs."""
+    _check_format(cot_format)
+    if cot_format == "openvla":
+        return None
+    starts, text = _offsets(ids, piece_table(tokenizer))
+    positions = [m.start(1) for m in TAG_RE[cot_format].finditer(text) if m.group(1) in tags]
+    return bisect.bisect_right(starts, min(positions)) - 1 if positions else None
 
 
 def action_start(
