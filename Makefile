@@ -15,7 +15,7 @@ PYTHON312 := $(shell for p in python3.12 $$(pyenv root 2>/dev/null)/versions/3.1
 	$$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo "$$p"; break; }; done)
 
-.PHONY: install sim-setup record-expert demo test lint format bench bench-sim clean
+.PHONY: install sim-setup record-expert sim-study demo test lint format bench bench-sim bench-train clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install it (e.g. 'pyenv install 3.12') or put python3.12 on PATH"; exit 1; }
@@ -34,6 +34,11 @@ sim-setup: install
 record-expert: install
 	$(VENV)/bin/emma-record-expert --episodes_per_task=20 --dataset.root=outputs/datasets/sim_expert \
 		--dataset.overwrite=true
+
+# The closed-loop study: expert demos -> lerobot-train (emma_x, openvla) -> lerobot-eval; docs/benchmarks.md.
+# SIM_STUDY_FLAGS adds flags, e.g. SIM_STUDY_FLAGS=--ablations (see scripts/sim_study.py --help).
+sim-study: install
+	$(PY) scripts/sim_study.py --record $(SIM_STUDY_FLAGS)
 
 demo: install
 	$(VENV)/bin/emma-build-dataset --data_dir=$(EMMA_SHARED)/data/bridge_rlds_sample/1.0.0 \
@@ -63,6 +68,10 @@ bench: install
 
 bench-sim: install
 	$(PY) scripts/bench_expert.py
+
+# The training step before/after the supervised-positions LM head, on the sim study's demos.
+bench-train: install
+	$(PY) scripts/bench_train.py
 
 clean:
 	rm -rf $(VENV) .sim outputs .pytest_cache .ruff_cache

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_emma.paths import shared_dir
 from lerobot_emma.reasoning.cot import Ablations
@@ -83,6 +83,13 @@ class EmmaConfig(PreTrainedConfig):
     # 0 = closed); `bridge_to_libero` maps a Bridge checkpoint's to robosuite's -1 = open, +1 = close
     # (LeRobot's LIBERO env; `reasoning.gripper_conventions`).
     gripper_transform: str = "none"
+    # Training only: shift each action id *fed* to the model (teacher forcing) with probability
+    # `action_input_noise_prob` by up to this many bins (uniform, never 0), the labels unchanged; 0 = off
+    # (OpenVLA's recipe). On few demonstrations the decoder otherwise learns to read the frame off the
+    # previous action ids instead of the image: one bin wrong in x at inference, and y, z and the gripper
+    # of another frame follow. See the sim study in docs/benchmarks.md.
+    action_input_noise_bins: int = 0
+    action_input_noise_prob: float = 0.5
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256
     # Parameter dtype of the backbone; `lerobot-train` maps it to accelerate's mixed precision.
@@ -117,6 +124,13 @@ class EmmaConfig(PreTrainedConfig):
     optimizer_lr: float = 5e-4
     optimizer_weight_decay: float = 0.0
     optimizer_grad_clip_norm: float = 1.0
+    # Learning-rate schedule: 0 = constant (OpenVLA's recipe). N > 0 = linear warm-up over
+    # `scheduler_warmup_steps`, then a cosine decay from `optimizer_lr` to `scheduler_decay_lr` over N steps
+    # (LeRobot's `cosine_decay_with_warmup`, which shrinks both to fit a shorter run). A decaying rate is
+    # what lets a small model trained from scratch fit its demonstrations precisely.
+    scheduler_decay_steps: int = 0
+    scheduler_warmup_steps: int = 0
+    scheduler_decay_lr: float = 1e-5
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -150,8 +164,21 @@ class EmmaConfig(PreTrainedConfig):
                 f"chunk_size > 1 needs cot_format='emma_x' (only its POLICIES block holds several actions), "
                 f"got {self.cot_format!r}"
             )
+        if self.action_input_noise_bins < 0 or not 0 <= self.action_input_noise_prob <= 1:
+            raise ValueError(
+                "need action_input_noise_bins >= 0 and 0 <= action_input_noise_prob <= 1, got "
+                f"{self.action_input_noise_bins} and {self.action_input_noise_prob}"
+            )
         if self.max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {self.max_new_tokens}")
+        if (
+            self.scheduler_decay_steps < 0
+            or not 0 <= self.scheduler_warmup_steps <= self.scheduler_decay_steps
+        ):
+            raise ValueError(
+                "need scheduler_decay_steps >= 0 (0 = constant lr) and 0 <= scheduler_warmup_steps <= "
+                f"scheduler_decay_steps, got {self.scheduler_decay_steps} and {self.scheduler_warmup_steps}"
+            )
         self._validate_lora()
 
     def _validate_lora(self) -> None:
@@ -207,8 +234,15 @@ class EmmaConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        if not self.scheduler_decay_steps:
+            return None
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
 
     def validate_features(self) -> None:
         """The policy needs its camera among the inputs and a 7-D action among the outputs.

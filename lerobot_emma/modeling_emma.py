@@ -373,46 +373,60 @@ class EmmaPolicy(PreTrainedPolicy):
     # --- training ---------------------------------------------------------------------------------------
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict[str, Any]]:
-        """Token cross-entropy on the targets; `reduction="none"` gives one loss per sample."""
+        """Token cross-entropy on the targets; `reduction="none"` gives one loss per sample.
+
+        The logits are computed at the supervised positions only (`OpenVLAModel.logits_at`): the same
+        loss, statistics and gradients as the full [B, L + 256, V] logits, at a fraction of the cost.
+        """
         if reduction not in ("mean", "none"):
             raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
         labels, action_mask = batch[LABELS], batch[ACTION_MASK]
-        out = self.model(
-            input_ids=batch[INPUT_IDS],
-            pixel_values=batch[PIXEL_VALUES],
-            attention_mask=batch[ATTENTION_MASK],
-        )
         # Layout [BOS, P patches, text 1..L-1]: text token t + 1 is predicted at position P + t, and
         # token 1 from the last patch, so positions P .. P + L - 2 predict labels[:, 1:].
-        logits = out.logits[:, self.model.num_patches : -1].float()  # [B, L - 1, V]
         targets, is_action = labels[:, 1:], action_mask[:, 1:]
-        token_loss = F.cross_entropy(
-            logits.transpose(1, 2), targets, ignore_index=IGNORE_INDEX, reduction="none"
-        )  # [B, L - 1]
-        trained = targets != IGNORE_INDEX
-        per_sample = (token_loss * trained).sum(1) / trained.sum(1).clamp(min=1)
-        stats = self._split_stats(token_loss, logits, targets, trained, is_action)
+        trained = targets != IGNORE_INDEX  # [B, L - 1]
+        selected = F.pad(trained, (self.model.num_patches, 1))  # [B, P + L]
+        input_ids = (
+            self._noisy_action_inputs(batch[INPUT_IDS], action_mask) if self.training else batch[INPUT_IDS]
+        )
+        logits = self.model.logits_at(input_ids, batch[PIXEL_VALUES], batch[ATTENTION_MASK], selected).float()
+        flat_targets = targets[trained]  # [N]
+        flat_loss = F.cross_entropy(logits, flat_targets, reduction="none")  # [N]
+        token_loss = torch.zeros(targets.shape, dtype=flat_loss.dtype, device=flat_loss.device)
+        token_loss = token_loss.masked_scatter(trained, flat_loss)  # [B, L - 1], 0 where untrained
+        per_sample = token_loss.sum(1) / trained.sum(1).clamp(min=1)
+        stats = self._split_stats(flat_loss, logits, flat_targets, is_action[trained])
         return (per_sample if reduction == "none" else per_sample.mean()), stats
 
-    def _split_stats(
-        self, token_loss: Tensor, logits: Tensor, targets: Tensor, trained: Tensor, is_action: Tensor
-    ) -> dict[str, float]:
+    def _noisy_action_inputs(self, input_ids: Tensor, action_mask: Tensor) -> Tensor:
+        """`action_input_noise_bins`: a share of the action ids fed to the model moved by 1..k bins (kept
+        inside the action ids); the labels are the clean ids."""
+        k, share = self.config.action_input_noise_bins, self.config.action_input_noise_prob
+        if not k or not share:
+            return input_ids
+        magnitude = torch.randint(1, k + 1, input_ids.shape, device=input_ids.device)
+        sign = torch.randint(0, 2, input_ids.shape, device=input_ids.device) * 2 - 1
+        hit = action_mask & (torch.rand(input_ids.shape, device=input_ids.device) < share)
+        first, last = self.action_tokenizer.first_id, self.action_tokenizer.last_id
+        return torch.where(hit, (input_ids + sign * magnitude).clamp(first, last), input_ids)
+
+    def _split_stats(self, token_loss: Tensor, logits: Tensor, targets: Tensor, is_action: Tensor) -> dict:
         """Action-token loss/accuracy, the L1 of the decoded actions, and the reasoning (CoT) part, for
-        logging. The L1 is in the normalised [-1, 1] space, predicted ids decoded as the reference does
-        (a non-action id counts as an end bin)."""
-        cot = trained & ~is_action
+        logging, over the N supervised tokens ([N] losses, [N, V] logits). The L1 is in the normalised
+        [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an end bin)."""
+        cot = ~is_action
         with torch.no_grad():
             predicted = logits.argmax(-1)
-            correct = predicted == targets
+            correct = (predicted == targets).float()
             decode = self.action_tokenizer.decode
             l1 = (decode(predicted[is_action], strict=False) - decode(targets[is_action], strict=False)).abs()
             return {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),
                 "action_l1": float(l1.mean()) if l1.numel() else float("nan"),
-                "action_accuracy": _masked_mean(correct.float(), is_action),
-                "cot_accuracy": _masked_mean(correct.float(), cot),
-                "n_target_tokens": float(trained.sum()),
+                "action_accuracy": _masked_mean(correct, is_action),
+                "cot_accuracy": _masked_mean(correct, cot),
+                "n_target_tokens": float(targets.numel()),
             }
 
     # --- inference --------------------------------------------------------------------------------------

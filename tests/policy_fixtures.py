@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.utils.collate import lerobot_collate_fn
 
 from lerobot_emma.configuration_emma import EmmaConfig
@@ -26,6 +27,14 @@ def tiny_config(tokenizer: Path, **overrides) -> EmmaConfig:
         "max_new_tokens": 48,
     }
     return EmmaConfig(**{**defaults, **overrides})
+
+
+def training_dataset(
+    config: EmmaConfig, root: Path, repo_id: str = "local/bridge_sample_emma"
+) -> LeRobotDataset:
+    """The dataset as `lerobot-train` loads it for `config` (the next actions of `action_delta_indices`)."""
+    meta = LeRobotDataset(repo_id, root=root).meta
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
 
 
 def raw_batch(dataset: LeRobotDataset, indices: list[int]) -> dict:

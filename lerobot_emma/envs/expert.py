@@ -43,6 +43,9 @@ class ExpertConfig:
     release_steps: int = 2  # steps with the gripper opening before retreating
     lifted: float = 0.02  # the source must rise this much during the lift, else the grasp is retried
     max_retries: int = 1
+    # How near the commanded position must come to a waypoint to count as there: 0 = exactly (the
+    # commands land on it); with noise injection the command is moved off it by every executed step.
+    command_tolerance: float = 0.0
 
 
 # Per-task settings (by ManiSkill env id); other tasks use the defaults.
@@ -106,6 +109,11 @@ class BridgeExpert:
             self._advance(state, objects)
         return self._move()
 
+    def perturbed(self, translation: np.ndarray) -> None:
+        """The last action was executed with `translation` (metres) added: the controller's target moved
+        by it, so the commanded position the next deltas are aimed from moves too (noise injection)."""
+        self._command = self._command + np.asarray(translation, dtype=np.float64)
+
     # ---------------------------------------------------------------------------------- phases
 
     def _waypoint(self, objects: dict[str, ObjectPose]) -> Waypoint:
@@ -149,7 +157,8 @@ class BridgeExpert:
             return False
         if goal.hold:
             return self._waited >= goal.hold
-        arrived = np.array_equal(goal.position, self._command) and goal.yaw == self._yaw
+        off = float(np.linalg.norm(goal.position - self._command))
+        arrived = off <= self.config.command_tolerance and goal.yaw == self._yaw
         close = np.linalg.norm(np.asarray(state[:3]) - goal.position) < self.config.tolerance
         return arrived and (close or self._waited >= self.config.settle_steps)
 
@@ -175,7 +184,7 @@ class BridgeExpert:
         if distance > limit:
             delta *= limit / distance
         dyaw = float(np.clip(goal.yaw - self._yaw, -cfg.max_yaw_step, cfg.max_yaw_step))
-        if distance == 0.0 and dyaw == 0.0:
+        if distance <= cfg.command_tolerance and dyaw == 0.0:
             self._waited += 1
         # land exactly on the waypoint, so arrival is an equality and never float drift
         self._command = goal.position.copy() if distance <= limit else self._command + delta

@@ -110,6 +110,7 @@ class SimplerBridgeEnv(gym.Env):
     ) -> None:
         super().__init__()
         self.env_id = resolve_task(task).env_id
+        self.layout_count = resolve_task(task).layouts
         self.height, self.width = observation_height, observation_width
         self.camera_name = camera_name
         self.include_gripper_pixel = include_gripper_pixel

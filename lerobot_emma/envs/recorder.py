@@ -13,8 +13,10 @@ python -m lerobot_emma.envs.recorder --tasks='[put_carrot_on_plate]' --episodes_
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
+import math
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -43,17 +45,36 @@ class Actor(Protocol):
 
 
 class ExpertActor:
-    """The scripted expert as an `Actor`: privileged object boxes from the env, the phase per step."""
+    """The scripted expert as an `Actor`: privileged object boxes from the env, the phase per step.
 
-    def __init__(self) -> None:
+    With `noise_std` > 0 the executed translation gets Gaussian noise (metres, per axis, from a generator
+    seeded by `noise_seed`) while the recorded label stays the expert's clean action, and the expert is
+    told of the shift: DART-style noise injection, so the demonstrations show how to recover from the
+    small errors a learned policy makes.
+    """
+
+    def __init__(self, noise_std: float = 0.0, noise_seed: int = 0) -> None:
         self.expert: BridgeExpert | None = None
+        self.noise_std = noise_std
+        self.rng = np.random.default_rng(noise_seed)
 
     def reset(self, observation: dict[str, Any], env: SimplerBridgeEnv) -> None:
-        self.expert = BridgeExpert(expert_config(env.env_id))
+        config = expert_config(env.env_id)
+        if self.noise_std:  # every executed step moves the command off its waypoint: arrive within 2 std
+            config = dataclasses.replace(config, command_tolerance=2 * self.noise_std * math.sqrt(3))
+        self.expert = BridgeExpert(config)
         self.expert.reset(observation["agent_pos"], env.objects())
 
     def act(self, observation: dict[str, Any], env: SimplerBridgeEnv) -> np.ndarray:
         return self.expert.act(observation["agent_pos"], env.objects())
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        """The action sent to the env for the recorded `action` (noise added, the expert told)."""
+        if not self.noise_std:
+            return action
+        noise = self.rng.normal(0.0, self.noise_std, 3)
+        self.expert.perturbed(noise)
+        return np.concatenate([action[:3] + noise, action[3:]]).astype(np.float32)
 
     @property
     def phase(self) -> str:
@@ -72,24 +93,41 @@ class Rollout:
     success: bool
 
 
-def rollout(env: SimplerBridgeEnv, actor: Actor, seed: int, max_steps: int) -> Rollout:
+def is_noop(action: np.ndarray, previous_gripper: float | None) -> bool:
+    """An action that neither moves the arm nor changes the gripper command (the expert waiting)."""
+    arm_still = not np.any(action[:6])
+    return arm_still and previous_gripper is not None and float(action[6]) == previous_gripper
+
+
+def rollout(
+    env: SimplerBridgeEnv, actor: Actor, seed: int, max_steps: int, drop_noops: bool = False
+) -> Rollout:
     """Run one seeded episode until the env ends it, the actor is done (`actor.done`) or `max_steps`;
-    success is the task's own check after the last executed action."""
+    success is the task's own check after the last executed action.
+
+    `drop_noops`: frames whose action is a no-op (`is_noop`) are executed but not recorded, as OpenVLA's
+    LIBERO fine-tuning removed them: a policy cloned from demonstrations full of pauses learns to stand
+    still. An actor with `executed` (the expert with noise injection) says what is sent to the env.
+    """
     if not env.include_gripper_pixel:
         raise ValueError("recording needs the gripper track: build the env with include_gripper_pixel=True")
     observation, info = env.reset(seed=seed)
     actor.reset(observation, env)
     frames: dict[str, list] = {"images": [], "states": [], "actions": [], "gripper_px": [], "phases": []}
+    previous_gripper = None
     for _ in range(max_steps):
         action = np.asarray(actor.act(observation, env), dtype=np.float32)
         if getattr(actor, "done", False):  # nothing left to do: the episode ends before this no-op
             break
-        frames["images"].append(observation["pixels"][env.camera_name])
-        frames["states"].append(observation["agent_pos"])
-        frames["gripper_px"].append(observation[GRIPPER_PX_KEY])
-        frames["actions"].append(action)
-        frames["phases"].append(getattr(actor, "phase", None))
-        observation, _, terminated, truncated, info = env.step(action)
+        if not (drop_noops and is_noop(action, previous_gripper)):
+            frames["images"].append(observation["pixels"][env.camera_name])
+            frames["states"].append(observation["agent_pos"])
+            frames["gripper_px"].append(observation[GRIPPER_PX_KEY])
+            frames["actions"].append(action)
+            frames["phases"].append(getattr(actor, "phase", None))
+        previous_gripper = float(action[6])
+        executed = actor.executed(action) if hasattr(actor, "executed") else action
+        observation, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             break
     phases = frames["phases"]
@@ -118,9 +156,20 @@ class RecordConfig:
             "stack_green_block_on_yellow_block",
         ]
     )
-    # Episodes per task, with seeds start_seed .. start_seed + episodes_per_task - 1 (seed = layout).
+    # Episodes per task, with seeds start_seed .. start_seed + episodes_per_task - 1. A seed picks the
+    # layout seed % (the task's layout count: 24, eggplant 64), as `lerobot-eval`'s seeds do.
     episodes_per_task: int = 20
     start_seed: int = 0
+    # Explicit seeds instead (then episodes_per_task and start_seed are ignored), e.g. '[0,24,48]' for
+    # three demonstrations of layout 0.
+    seeds: list[int] = field(default_factory=list)
+    # Record only the steps that move the arm or change the gripper command (`recorder.is_noop`); the
+    # waits are still executed. Behaviour cloning on demonstrations with pauses learns to stand still.
+    drop_noops: bool = False
+    # DART-style noise injection: std (metres, per axis) of Gaussian noise added to the executed
+    # translation of a layout's repeats (seeds >= the layout count; the first pass over the layouts stays
+    # clean), the recorded label being the expert's clean action. 0 = off.
+    action_noise: float = 0.0
     # Also write episodes the expert failed (default: skip them, reported as `unsuccessful rollout`).
     keep_failures: bool = False
     # Most steps per episode; None = the task's own limit (60, eggplant 120). The expert needs ~35.
@@ -141,6 +190,15 @@ class RecordConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
+        if any(seed < 0 for seed in self.seeds) or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and >= 0, got {self.seeds}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+
+    @property
+    def seed_list(self) -> list[int]:
+        """The seeds recorded per task."""
+        return self.seeds or list(range(self.start_seed, self.start_seed + self.episodes_per_task))
 
 
 def _env_config(cfg: RecordConfig, task: str) -> SimplerBridgeEnvConfig:
@@ -165,22 +223,24 @@ class ExpertRecording:
         self.envs: dict[int, SimplerBridgeEnv] = {}
 
     def source(self) -> EpisodeSource:
-        last_seed = self.cfg.start_seed + self.cfg.episodes_per_task - 1
+        seeds = self.cfg.seed_list
         settings = {
             "origin": "Scripted-expert rollouts in the ManiSkill3 BridgeData V2 twins (WidowX 250, 5 Hz)",
             "source": "maniskill3 scripted expert (lerobot_emma.envs.expert)",
             "tasks": [env_cfg.env_id for env_cfg in self.env_configs],
-            "seeds": f"{self.cfg.start_seed}..{last_seed} per task",
+            "seeds": f"{_ranges(seeds)} per task",
             "keep_failures": self.cfg.keep_failures,
+            "drop_noops": self.cfg.drop_noops,
+            "action_noise": self.cfg.action_noise,
         }
         return EpisodeSource(candidates=self._candidates, settings=settings)
 
     def _candidates(self) -> Iterator[EpisodeCandidate]:
+        seeds = self.cfg.seed_list
         for index, env_cfg in enumerate(self.env_configs):
-            for k in range(self.cfg.episodes_per_task):
-                seed = self.cfg.start_seed + k
+            for k, seed in enumerate(seeds):
                 yield EpisodeCandidate(
-                    ordinal=index * self.cfg.episodes_per_task + k,
+                    ordinal=index * len(seeds) + k,
                     where=f"{env_cfg.env_id} seed {seed}",
                     load=functools.partial(self._load, index, seed),
                 )
@@ -191,7 +251,10 @@ class ExpertRecording:
         if index not in self.envs:
             self.close()  # candidates come task by task: the previous task's env is done
             self.envs[index] = SimplerBridgeEnv(**env_cfg.env_kwargs)
-        result = rollout(self.envs[index], ExpertActor(), seed, env_cfg.episode_length)
+        env = self.envs[index]
+        noise = self.cfg.action_noise if seed >= env.layout_count else 0.0
+        actor = ExpertActor(noise_std=noise, noise_seed=seed)
+        result = rollout(env, actor, seed, env_cfg.episode_length, drop_noops=self.cfg.drop_noops)
         if not result.success and not self.cfg.keep_failures:
             raise SkipEpisode(
                 "unsuccessful rollout", f"{env_cfg.env_id} seed {seed}: the expert did not succeed"
@@ -202,6 +265,17 @@ class ExpertRecording:
         for env in self.envs.values():
             env.close()
         self.envs.clear()
+
+
+def _ranges(values: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0..2, 5' (for the dataset card)."""
+    parts, start = [], None
+    for i, value in enumerate(values):
+        start = value if start is None else start
+        if i + 1 == len(values) or values[i + 1] != value + 1:
+            parts.append(str(value) if value == start else f"{start}..{value}")
+            start = None
+    return ", ".join(parts)
 
 
 def record_expert(cfg: RecordConfig) -> BuildSummary:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
 
 GYM_ID = "lerobot_emma/SimplerBridge-v0"
 GRIPPER_PX_KEY = "emma.gripper_px"  # LeRobot's preprocess_observation makes it observation.emma.gripper_px
@@ -21,17 +22,19 @@ CONTROL_FPS = 5  # the Bridge twins' control rate (sim 500 Hz), as BridgeData V2
 
 @dataclass(frozen=True)
 class BridgeTask:
-    """One ManiSkill3 Bridge task: its env id and its own step limit."""
+    """One ManiSkill3 Bridge task: its env id, its own step limit and its number of object layouts
+    (`episode_id` is taken modulo it)."""
 
     env_id: str
     max_steps: int
+    layouts: int = 24
 
 
 TASKS: dict[str, BridgeTask] = {
     "put_carrot_on_plate": BridgeTask("PutCarrotOnPlateInScene-v1", 60),
     "put_spoon_on_towel": BridgeTask("PutSpoonOnTableClothInScene-v1", 60),
     "stack_green_block_on_yellow_block": BridgeTask("StackGreenCubeOnYellowCubeBakedTexInScene-v1", 60),
-    "put_eggplant_in_basket": BridgeTask("PutEggplantInBasketScene-v1", 120),
+    "put_eggplant_in_basket": BridgeTask("PutEggplantInBasketScene-v1", 120, layouts=64),
 }
 
 
@@ -135,3 +138,21 @@ class SimplerBridgeEnvConfig(EnvConfig):
     def gym_kwargs(self) -> dict:
         # max_episode_steps is gym.make's: its TimeLimit truncates, and LeRobot's rollout reads the limit
         return {**self.env_kwargs, "max_episode_steps": self.episode_length}
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """LeRobot's vector env, each sub-env held still once its episode has ended.
+
+        `lerobot-eval` steps every sub-env until the slowest is done. Without the hold, a finished sub-env
+        is auto-reset onto the next layout and simulated for nothing; with LeRobot's
+        `FreezeAfterEpisodeEnd` it replays its terminal step instead, so a batch of envs evaluates each
+        seed's layout exactly as one env would, and finished envs cost no simulation.
+        """
+        env_cls = gym.vector.AsyncVectorEnv if (use_async_envs and n_envs > 1) else gym.vector.SyncVectorEnv
+        make_one = freeze_after_episode_end(
+            lambda: gym.make(self.gym_id, disable_env_checker=self.disable_env_checker, **self.gym_kwargs)
+        )
+        extra = {"context": "forkserver"} if env_cls is gym.vector.AsyncVectorEnv else {}
+        vector = env_cls([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
+        return {self.type: {0: vector}}

@@ -82,18 +82,27 @@ def _letterbox(image: Image.Image, fill: tuple[int, int, int]) -> Image.Image:
     return ImageOps.expand(image, border=(horizontal, vertical, horizontal, vertical), fill=fill)
 
 
-def _transform(image: Image.Image, spec: FeaturizerSpec, strategy: str) -> np.ndarray:
-    """One featurizer's pipeline: PIL RGB image -> float32 [3, S, S]."""
+def _resized(image: Image.Image, spec: FeaturizerSpec, strategy: str) -> Image.Image:
+    """One featurizer's geometry: PIL RGB image -> its S x S input image."""
     size = spec.image_size
     if strategy == "resize-naive":
-        image = image if image.size == (size, size) else image.resize((size, size), Image.BICUBIC)
-    else:
-        if strategy == "letterbox":
-            image = _letterbox(image, tuple(int(255 * m) for m in spec.mean))
-        image = _center_crop(_resize_short_side(image, size), size)
+        return image if image.size == (size, size) else image.resize((size, size), Image.BICUBIC)
+    if strategy == "letterbox":
+        image = _letterbox(image, tuple(int(255 * m) for m in spec.mean))
+    return _center_crop(_resize_short_side(image, size), size)
+
+
+def _normalised(image: Image.Image, spec: FeaturizerSpec) -> np.ndarray:
+    """S x S PIL image -> float32 [3, S, S] in the featurizer's normalisation."""
     pixels = np.asarray(image, dtype=np.uint8).astype(np.float32) / np.float32(255)  # [S, S, 3]
     mean, std = np.asarray(spec.mean, np.float32), np.asarray(spec.std, np.float32)
     return ((pixels - mean) / std).transpose(2, 0, 1)
+
+
+def _geometry_key(spec: FeaturizerSpec, strategy: str) -> tuple:
+    """Featurizers with equal keys get the same resized image (DINOv2 and SigLIP at 224 px, unless
+    letterboxed with their different fill colours), so it is computed once."""
+    return spec.image_size, strategy, spec.mean if strategy == "letterbox" else None
 
 
 def preprocess_image(
@@ -113,8 +122,14 @@ def preprocess_image(
     pil = Image.fromarray(to_uint8_hwc(image))
     if min(pil.size) == 0:
         raise ValueError(f"empty image of size {pil.size}")
-    specs = VISION_BACKBONES[vision_backbone_id]
-    return torch.from_numpy(np.concatenate([_transform(pil, s, image_resize_strategy) for s in specs]))
+    resized: dict[tuple, Image.Image] = {}
+    channels = []
+    for spec in VISION_BACKBONES[vision_backbone_id]:
+        key = _geometry_key(spec, image_resize_strategy)
+        if key not in resized:
+            resized[key] = _resized(pil, spec, image_resize_strategy)
+        channels.append(_normalised(resized[key], spec))
+    return torch.from_numpy(np.concatenate(channels))
 
 
 def preprocess_images(

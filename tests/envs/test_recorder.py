@@ -91,3 +91,25 @@ def test_recorded_demos_label_like_the_labeller(sim_dataset: Path):
         labels = label_trajectory(columns[schema.STATE][rows], columns[schema.ACTION][rows])
         np.testing.assert_array_equal(columns[schema.SEGMENT_INDEX][rows].ravel(), labels.segment_ids)
         np.testing.assert_array_equal(columns[schema.LOOKAHEAD_INDEX][rows].ravel(), labels.lookahead)
+
+
+def test_noops_are_still_arm_actions_that_keep_the_gripper_command():
+    from lerobot_emma.envs.recorder import is_noop
+
+    still_open = np.array([0, 0, 0, 0, 0, 0, 1.0], dtype=np.float32)
+    assert is_noop(still_open, previous_gripper=1.0)
+    assert not is_noop(still_open, previous_gripper=0.0)  # the gripper opens: kept
+    assert not is_noop(still_open, previous_gripper=None)  # the first step: kept
+    assert not is_noop(np.array([0, 0, 0.01, 0, 0, 0, 1.0]), previous_gripper=1.0)  # the arm moves
+
+
+def test_record_config_takes_explicit_seeds_and_checks_them():
+    import pytest
+
+    from lerobot_emma.envs.recorder import RecordConfig
+
+    assert RecordConfig(episodes_per_task=3, start_seed=5).seed_list == [5, 6, 7]
+    assert RecordConfig(seeds=[0, 24, 48]).seed_list == [0, 24, 48]
+    for bad in ({"seeds": [1, 1]}, {"seeds": [-1]}, {"action_noise": -0.1}):
+        with pytest.raises(ValueError):
+            RecordConfig(**bad)

@@ -8,10 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from lerobot.datasets import LeRobotDataset
-from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy
-from policy_fixtures import raw_batch, tiny_config
+from policy_fixtures import raw_batch, tiny_config, training_dataset
 from test_lerobot_train import LOSS, lerobot_train
 
 from lerobot_emma.configuration_emma import EmmaConfig
@@ -26,9 +24,7 @@ CHUNK = 3
 def chunked(emma_dataset_root: Path, llama2_tokenizer_model: Path):
     """(config, dataset loading CHUNK actions per frame as lerobot-train does, policy, preprocessor)."""
     config = tiny_config(llama2_tokenizer_model, chunk_size=CHUNK)
-    meta = LeRobotDataset("local/bridge_sample_emma", root=emma_dataset_root).meta
-    delta = resolve_delta_timestamps(config, meta)
-    dataset = LeRobotDataset("local/bridge_sample_emma", root=emma_dataset_root, delta_timestamps=delta)
+    dataset = training_dataset(config, emma_dataset_root)
     torch.manual_seed(0)
     policy = make_policy(config, ds_meta=dataset.meta)
     pre, _ = make_emma_pre_post_processors(config, dataset_stats=dataset.meta.stats)
@@ -80,13 +76,14 @@ def test_action_l1_is_zero_for_perfect_predictions(chunked):
     batch = pre(raw_batch(dataset, [0, 5]))
     targets, is_action = batch[LABELS][:, 1:], batch[ACTION_MASK][:, 1:]
     trained = targets != IGNORE_INDEX
-    perfect = F.one_hot(targets.clamp(min=0), policy.model.vocab_size).float()
+    targets, is_action = targets[trained], is_action[trained]  # the N supervised tokens
+    perfect = F.one_hot(targets, policy.model.vocab_size).float()
     zeros = torch.zeros(targets.shape)
-    stats = policy._split_stats(zeros, perfect, targets, trained, is_action)
+    stats = policy._split_stats(zeros, perfect, targets, is_action)
     assert stats["action_l1"] == 0 and stats["action_accuracy"] == 1
     shifted = torch.where(is_action, (targets + 40).clamp(max=policy.action_tokenizer.last_id), targets)
-    wrong = F.one_hot(shifted.clamp(min=0), policy.model.vocab_size).float()
-    stats = policy._split_stats(zeros, wrong, targets, trained, is_action)
+    wrong = F.one_hot(shifted, policy.model.vocab_size).float()
+    stats = policy._split_stats(zeros, wrong, targets, is_action)
     assert stats["action_l1"] > 0.1
 
 

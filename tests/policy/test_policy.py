@@ -140,3 +140,17 @@ def test_a_well_formed_generation_is_parsed_and_its_actions_executed(make_tiny, 
     assert (normalised - batch["action"]).abs().max() <= bin_width
     actions = post(normalised)
     torch.testing.assert_close(actions[:, 6], raw["action"][:, 6], atol=bin_width, rtol=0)
+
+
+def test_the_scheduler_preset_is_constant_by_default_and_cosine_on_request():
+    from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
+
+    from lerobot_emma.configuration_emma import EmmaConfig
+
+    assert EmmaConfig(device="cpu").get_scheduler_preset() is None  # OpenVLA's constant rate
+    preset = EmmaConfig(device="cpu", optimizer_lr=1e-3, scheduler_decay_steps=500, scheduler_warmup_steps=50)
+    scheduler = preset.get_scheduler_preset()
+    assert isinstance(scheduler, CosineDecayWithWarmupSchedulerConfig)
+    assert (scheduler.peak_lr, scheduler.num_decay_steps, scheduler.num_warmup_steps) == (1e-3, 500, 50)
+    with pytest.raises(ValueError, match="scheduler_warmup_steps"):
+        EmmaConfig(device="cpu", scheduler_decay_steps=10, scheduler_warmup_steps=20)

@@ -1,0 +1,77 @@
+"""`scripts/sim_study.py` end to end at CI size: one training layout (one demo), a few
+training steps per variant, a 3-step evaluation on the training layout and a held-out one; then a rerun
+that resumes from every stage's output; one ablation stands for the three. No success bar: a 3-step tiny
+policy does not act."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ABLATION = "emma_x w/o motion plan"
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "sim_study.py"
+FLAGS = [
+    "--train-layouts=0",
+    "--eval-layouts=1",
+    "--demos-per-layout=1",
+    "--steps=3",
+    "--batch-size=2",
+    "--warmup-steps=1",
+    "--episode-length=3",
+    "--max-new-tokens=16",
+    "--eval-batch-size=1",
+    "--ablations",
+    "--variants=openvla,emma_x,emma_x w/o motion plan",
+]
+
+
+def _study(out: Path, shared_dir: Path) -> str:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EMMA_SHARED": str(shared_dir)}
+    command = [sys.executable, str(SCRIPT), f"--out={out}", *FLAGS]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env, cwd=out.parent)
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-3000:]
+    return log
+
+
+def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_path: Path):
+    out = tmp_path / "study"
+    log = _study(out, shared_dir)
+    study = json.loads((out / "study.json").read_text())
+    rows = {(row["variant"], row["layouts"]): row for row in study["rows"]}
+    assert set(rows) == {
+        (variant, layouts)
+        for variant in ("expert", "expert, MIN_MAX + 256-bin tokens", "emma_x", "openvla", ABLATION)
+        for layouts in ("train", "held-out")
+    }
+    assert rows["expert", "train"]["successes"] == {"0": False}  # 3 steps are too few, even for the expert
+    for variant in ("emma_x", "openvla"):
+        assert set(rows[variant, "train"]["successes"]) == {"0"}
+        assert set(rows[variant, "held-out"]["successes"]) == {"1"}
+        assert 0.0 <= rows[variant, "train"]["action_accuracy"] <= 1.0
+        assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
+    assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
+    ablated = json.loads(
+        (
+            out
+            / "train"
+            / "emma_x_wo_motion_plan"
+            / "checkpoints"
+            / "last"
+            / "pretrained_model"
+            / "config.json"
+        ).read_text()
+    )
+    assert ablated["without_motion_plan"] is True
+    assert rows["openvla", "train"]["parse_rate"] is None
+    demos = json.loads((out / "demos" / "meta" / "info.json").read_text())
+    assert demos["total_episodes"] == 1
+    assert "| emma_x | held-out | 0/1 (0%) |" in log
+
+    rerun = _study(out, shared_dir)
+    assert "[demos]" in rerun and "exists: kept" in rerun
+    assert rerun.count("checkpoint exists: kept") == 3
+    assert "lerobot-eval on layouts" not in rerun
