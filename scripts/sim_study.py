@@ -246,8 +246,7 @@ class Study:
 
     def evaluate(self, variant: str, layout_ids: list[int]) -> dict:
         """`lerobot-eval` on `layout_ids` (one call per consecutive run); per-layout success and timing."""
-        name = f"{layouts_label(layout_ids)}"
-        folder = self.out / "eval" / slug(variant) / name.replace(",", "_")
+        folder = self.out / "eval" / slug(variant) / layouts_label(layout_ids).replace(",", "_")
         successes: dict[int, bool] = {}
         seconds = 0.0
         for first, count in runs(layout_ids):
@@ -324,13 +323,13 @@ class QuantisedExpert(ExpertActor):
     def __init__(self, to_model: list, to_env: list, action_tokenizer) -> None:
         super().__init__()
         self.to_model, self.to_env, self.action_tokenizer = to_model, to_env, action_tokenizer
-        self.errors: list[float] = []  # largest translation error per step (metres)
 
     @classmethod
     def from_dataset(cls, root: Path, n_bins: int, action_mode: str) -> QuantisedExpert:
         from lerobot.configs import NormalizationMode
         from lerobot.datasets import LeRobotDataset
         from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+        from lerobot.utils.feature_utils import dataset_to_policy_features
 
         from lerobot_emma import processor_emma as emma
         from lerobot_emma.configuration_emma import EmmaConfig
@@ -345,7 +344,7 @@ class QuantisedExpert(ExpertActor):
             n_action_bins=n_bins,
             normalization_mapping=mapping,
         )
-        config.output_features = {k: v for k, v in dataset_policy_features(meta).items() if k == "action"}
+        config.output_features = {"action": dataset_to_policy_features(meta.features)["action"]}
         pre, post = emma.make_emma_pre_post_processors(config, dataset_stats=meta.stats)
         model_side = (emma.EmmaStashGripperStep, NormalizerProcessorStep, emma.EmmaClampActionStep)
         env_side = (emma.EmmaStashGripperStep, UnnormalizerProcessorStep, emma.EmmaGripperPassthroughStep)
@@ -359,9 +358,7 @@ class QuantisedExpert(ExpertActor):
         """What the env gets when a policy predicts exactly the expert's action."""
         normalised = _through(self.to_model, torch.as_tensor(action, dtype=torch.float32)[None])
         centres = self.action_tokenizer.decode(self.action_tokenizer.encode(normalised))
-        sent = _through(self.to_env, centres)[0].numpy().astype(np.float32)
-        self.errors.append(float(np.abs(sent[:3] - action[:3]).max()))
-        return sent
+        return _through(self.to_env, centres)[0].numpy().astype(np.float32)
 
 
 def _through(steps: list, action: torch.Tensor) -> torch.Tensor:
@@ -373,12 +370,6 @@ def _through(steps: list, action: torch.Tensor) -> torch.Tensor:
     for step in steps:
         transition = step(transition)
     return transition[TransitionKey.ACTION]
-
-
-def dataset_policy_features(meta) -> dict:
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    return dataset_to_policy_features(meta.features)
 
 
 def layouts_label(layout_ids: list[int]) -> str:
