@@ -48,7 +48,8 @@ class EmmaConfig(PreTrainedConfig):
     without_lookahead_gripper: bool = False
     without_grounded_reasoning: bool = False
     # Where the prompt's CURRENT GRIPPER pixel comes from: `dataset` reads `observation.emma.gripper_px`
-    # (falls back to [-1, -1], the release's "not found", when absent or NaN); `none` always writes [-1, -1].
+    # (falls back to [0, 0], the release's "not found" (-1, -1) on its grid, when absent or NaN); `none`
+    # always writes [0, 0]. Off-frame pixels are written unclamped, as the release does.
     gripper_source: str = "dataset"
     # Upper bound on generated tokens per reasoning step (reasoning + action tokens).
     max_new_tokens: int = 512

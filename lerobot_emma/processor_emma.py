@@ -42,11 +42,11 @@ from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.model.tokenization import load_llama2_tokenizer
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
-from lerobot_emma.reasoning.cot import Ablations, CotFields, build_target, ids_to_bins
+from lerobot_emma.reasoning.cot import EMMA_GRID, Ablations, CotFields, build_target, ids_to_bins
 from lerobot_emma.reasoning.prompts import ecot_prompt, emma_x_prompt_ids, encode_prompt, openvla_prompt_ids
 
-EMMA_GRID = 224
-NOT_FOUND = (-1, -1)  # the release's gripper pixel when the gripper was not located
+RELEASE_FRAME = 256  # the release's detector finds the gripper in 256 x 256 frames ...
+NOT_FOUND = (-1, -1)  # ... and returns this pixel when it does not find it
 # Keys `emma_pack_inputs` adds to the observation; `EmmaPolicy` reads them.
 PIXEL_VALUES = "observation.emma.pixel_values"
 INPUT_IDS = "observation.emma.input_ids"
@@ -145,13 +145,19 @@ class EmmaGripperPassthroughStep(_RestoreGripperStep):
 
 
 def pixel_on_grid(xy: Any) -> tuple[int, int] | None:
-    """(x, y) fractions of width/height -> ints on the 224 grid; None when absent or not finite."""
+    """(x, y) fractions of width/height -> the prompt's 224 grid, as the release converts its detector's
+    256-frame pixel: `int(x * 224 / 256)`, truncated toward zero and not clamped (an off-frame point stays
+    off the grid); None when absent or not finite."""
     if xy is None:
         return None
     values = [float(v) for v in torch.as_tensor(xy).reshape(-1).tolist()]
     if len(values) != 2 or not all(math.isfinite(v) for v in values):
         return None
-    return tuple(min(max(int(v * EMMA_GRID), 0), EMMA_GRID - 1) for v in values)  # type: ignore[return-value]
+    return tuple(int(v * EMMA_GRID) for v in values)  # type: ignore[return-value]
+
+
+# The prompt's pixel for a gripper that was not found: the release converts NOT_FOUND like any pixel.
+UNKNOWN_ON_GRID = tuple(int(v * EMMA_GRID / RELEASE_FRAME) for v in NOT_FOUND)  # (0, 0)
 
 
 def _as_list(value: Any, batch: int) -> list[Any]:
@@ -215,12 +221,12 @@ class EmmaPackInputsStep(ProcessorStep):
         return ActionTokenizer(vocab_size=self.tokenizer.vocab_size, n_bins=self.n_action_bins)
 
     def prompt_ids(self, task: str, gripper: tuple[int, int] | None) -> list[int]:
-        """The format's inference prompt; Emma-X writes [-1, -1] for an unknown gripper."""
+        """The format's inference prompt; Emma-X writes the release's [0, 0] for an unknown gripper."""
         if self.cot_format == "openvla":
             return openvla_prompt_ids(self.tokenizer, task)
         if self.cot_format == "ecot":
             return encode_prompt(self.tokenizer, ecot_prompt(task), append_space_token=False)
-        use = gripper if self.gripper_source == "dataset" and gripper is not None else NOT_FOUND
+        use = gripper if self.gripper_source == "dataset" and gripper is not None else UNKNOWN_ON_GRID
         return emma_x_prompt_ids(self.tokenizer, task, list(use))
 
     def target(self, row: dict[str, Any], actions: torch.Tensor) -> tuple[list[int], list[int]]:

@@ -34,7 +34,7 @@ from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 
 COT_FORMATS: tuple[str, ...] = ("emma_x", "ecot", "openvla")
 ACTION_DIM = 7
-EMMA_GRID = 224  # NEXT GRIPPER pixels
+EMMA_GRID = 224  # CURRENT / NEXT GRIPPER pixels (off-frame points fall off it, written as they are)
 ECOT_GRID = 256  # GRIPPER POSITION pixels
 EMMA_TAGS = ("REASONING", "SUBTASK", "NEXT GRIPPER", "MOVEMENT", "POLICIES")
 ECOT_TAGS = (
@@ -77,7 +77,8 @@ class Ablations:
 class CotFields:
     """One sample's reasoning and actions. Text fields round-trip when stripped and on one line.
 
-    `gripper_next` is the look-ahead pixel on the 224 grid; `actions` are groups of 7 bins (0..255).
+    `gripper_next` is the look-ahead pixel on the 224 grid (unclamped, as the release writes it);
+    `actions` are groups of 7 bins (0..255).
     The ECoT-only fields: `gripper_positions` are 256-grid pixels, `visible_objects` the rendered
     `name [x0, y0, x1, y1], ...` string, `move` the move primitive.
     """
@@ -161,7 +162,7 @@ def _emma_head(fields: CotFields, ablations: Ablations) -> str:
             raise ValueError(
                 "gripper_next is None but the NEXT GRIPPER block is on (without_lookahead_gripper)"
             )
-        _check_grid(fields.gripper_next, EMMA_GRID, "gripper_next")
+        _check_point(fields.gripper_next, None, "gripper_next")  # unclamped, as the release writes it
         blocks.append(f"NEXT GRIPPER: {_point(fields.gripper_next)}\n")
     if not ablations.without_motion_plan:
         blocks.append(f"MOVEMENT:\n{fields.movement}\n")
@@ -170,7 +171,7 @@ def _emma_head(fields: CotFields, ablations: Ablations) -> str:
 
 def _ecot_tag_values(fields: CotFields, ablations: Ablations) -> list[tuple[str, str]]:
     for xy in fields.gripper_positions:
-        _check_grid(xy, ECOT_GRID, "gripper_positions")
+        _check_point(xy, ECOT_GRID, "gripper_positions")
     flat = ", ".join(str(int(v)) for xy in fields.gripper_positions for v in xy)
     pairs = [
         ("TASK", fields.task),
@@ -202,9 +203,15 @@ def _ecot_head(fields: CotFields, ablations: Ablations) -> str:
     return text.removeprefix("TASK: ")
 
 
-def _check_grid(xy: Sequence[int], grid: int, name: str) -> None:
-    if len(xy) != 2 or not all(0 <= operator.index(v) < grid for v in xy):
-        raise ValueError(f"{name} must be two ints in [0, {grid}), got {xy!r}")
+def _check_point(xy: Sequence[int], grid: int | None, name: str) -> None:
+    """Two ints, each in [0, grid) unless `grid` is None."""
+    try:
+        values = [operator.index(v) for v in xy]
+    except TypeError:
+        values = []
+    if len(values) != 2 or not (grid is None or all(0 <= v < grid for v in values)):
+        bounds = "" if grid is None else f" in [0, {grid})"
+        raise ValueError(f"{name} must be two ints{bounds}, got {xy!r}")
 
 
 def _segments(
@@ -318,15 +325,15 @@ def _split_tags(text: str, cot_format: str) -> tuple[dict[str, str], list[str]]:
     return values, problems
 
 
-def _parse_point(value: str | None, grid: int, name: str, problems: list[str]) -> tuple[int, int] | None:
+def _parse_point(value: str | None, name: str, problems: list[str]) -> tuple[int, int] | None:
+    """`[x, y]`, any ints of up to 6 digits: the release writes NEXT GRIPPER unclamped (`[-2, 229]`)."""
     if value is None:
         return None
     match = _POINT_RE.match(value)
-    point = (int(match.group(1)), int(match.group(2))) if match else None
-    if point is None or not all(0 <= v < grid for v in point):
-        problems.append(f"{name} is not a point on the {grid} grid: {value[:40]!r}")
+    if match is None:
+        problems.append(f"{name} is not an [x, y] point: {value[:40]!r}")
         return None
-    return point
+    return int(match.group(1)), int(match.group(2))
 
 
 def _parse_points(value: str | None, problems: list[str]) -> list[tuple[int, int]] | None:
@@ -395,7 +402,7 @@ def parse_text(text: str, cot_format: str, ablations: Ablations = Ablations()) -
         parsed = ParsedReasoning(
             subtask=values.get("SUBTASK"),
             reason=values.get("REASONING"),
-            gripper_next=_parse_point(values.get("NEXT GRIPPER"), EMMA_GRID, "NEXT GRIPPER", problems),
+            gripper_next=_parse_point(values.get("NEXT GRIPPER"), "NEXT GRIPPER", problems),
             movement=movement,
             movement_plan=_parse_plan(movement, problems),
             problems=problems,

@@ -56,8 +56,9 @@ def openvla_prompt(instruction: str) -> str:
 def emma_x_prompt(instruction: str, gripper_2d: Sequence[int]) -> str:
     """Emma-X's CURRENT GRIPPER prompt; `gripper_2d` is the gripper pixel `[x, y]` on the 224 x 224 grid.
 
-    The instruction goes in as given (Emma-X does not lower-case it); `(-1, -1)` is the release's value for
-    a gripper that was not found.
+    The instruction goes in as given (Emma-X does not lower-case it). Any ints are written as given: the
+    release writes off-frame points unclamped (`[-9, -3]`) and an unknown gripper as `[0, 0]` (its
+    detector's `(-1, -1)` converted to the grid, `processor_emma.UNKNOWN_ON_GRID`).
     """
     if len(gripper_2d) != 2 or not all(
         isinstance(v, Integral) and not isinstance(v, bool) for v in gripper_2d

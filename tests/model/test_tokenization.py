@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import shutil
 from pathlib import Path
 
@@ -48,13 +49,54 @@ def test_the_self_check_catches_autotokenizers_missing_dummy_prefix(llama2_token
         check_llama2_tokenizer(auto)
 
 
-def test_runs_of_spaces_follow_hf_not_sentencepiece(tokenizer, llama2_tokenizer_model: Path):
-    """Documented difference (see tokenization.py): only text with repeated spaces is affected."""
+WHITESPACE_CASES = [
+    "put  the cup",  # transformers 5 alone: ▁put ▁▁ the ▁cup
+    " leading space",  # ... and ▁leading without the dummy prefix
+    "  two leading",
+    "trailing ",
+    "trailing   ",
+    "a   b",
+    "a    b",
+    "   ",
+    " ",
+    "",
+    "line\nbreak",
+    "two\n\nbreaks \n  indented",
+    "\nleading newline",
+    "tab\tand  spaces\t",
+    "Put the eggplant  in the pot.",
+    "move  the   spoon    to the  towel  ",
+]
+
+
+@pytest.mark.parametrize("text", WHITESPACE_CASES)
+def test_whitespace_encodes_as_sentencepiece_does(tokenizer, llama2_tokenizer_model: Path, text: str):
     spm = pytest.importorskip("sentencepiece")
     sp = spm.SentencePieceProcessor(model_file=str(llama2_tokenizer_model))
-    assert tokenizer.tokenize("put  the cup") == ["▁put", "▁▁", "the", "▁cup"]
-    assert sp.encode("put  the cup", out_type=str) == ["▁put", "▁", "▁the", "▁cup"]
-    assert tokenizer("put the cup", add_special_tokens=False)["input_ids"] == sp.encode("put the cup")
+    assert tokenizer(text, add_special_tokens=False)["input_ids"] == sp.encode(text)
+    assert tokenizer.decode(tokenizer(text)["input_ids"], skip_special_tokens=True) == text
+
+
+def test_random_whitespace_mixes_encode_as_sentencepiece_does(tokenizer, llama2_tokenizer_model: Path):
+    spm = pytest.importorskip("sentencepiece")
+    sp = spm.SentencePieceProcessor(model_file=str(llama2_tokenizer_model))
+    rng = random.Random(0)
+    words = ["put", "the", "carrot", "on", "plate", "Move", "é", "☃", "x", "12", "-3", ",", "[", "]", ":"]
+    gaps = ["", " ", "  ", "   ", "    ", "\n", "\n\n", " \n", "\t", "  \n "]
+    texts = [
+        "".join(rng.choice(gaps) + rng.choice(words) for _ in range(rng.randint(1, 8))) for _ in range(500)
+    ]
+    assert [t for t in texts if tokenizer(t, add_special_tokens=False)["input_ids"] != sp.encode(t)] == []
+
+
+def test_the_self_check_catches_hf_whitespace_merges(llama2_tokenizer_model: Path):
+    """transformers 5's own build of tokenizer.model (merges by piece id) is refused."""
+    from transformers import LlamaTokenizer
+
+    hf = LlamaTokenizer.from_pretrained(str(llama2_tokenizer_model.parent), add_bos_token=True)
+    hf.add_special_tokens({"pad_token": "<PAD>"})
+    with pytest.raises(ValueError, match="whitespace"):
+        check_llama2_tokenizer(hf)
 
 
 def test_a_missing_sentencepiece_is_named(llama2_tokenizer_model: Path, monkeypatch):

@@ -26,13 +26,16 @@ from lerobot_emma.processor_emma import (
     PIXEL_VALUES,
     PROMPT_LENGTH,
     RAW_GRIPPER,
+    UNKNOWN_ON_GRID,
     EmmaClampActionStep,
     EmmaPackInputsStep,
     EmmaStashGripperStep,
     backbone_config,
     make_emma_pre_post_processors,
+    pixel_on_grid,
 )
 from lerobot_emma.reasoning.cot import parse_generated
+from lerobot_emma.reasoning.prompts import emma_x_prompt_ids
 
 STANDARD_STEPS = {
     "rename_observations_processor",
@@ -77,7 +80,7 @@ def test_training_batch_is_prompt_plus_target_with_prompt_masked(make_tiny, emma
         assert (labels[b, n:length] == ids[b, n:length]).all() and ids[b, length - 1] == 2  # target + EOS
         assert (labels[b, length:] == IGNORE_INDEX).all() and (mask[b, length:] == 0).all()  # right pad
         assert int(batch[ACTION_MASK][b].sum()) == 7
-        assert "CURRENT GRIPPER: [-1, -1]" in policy.tokenizer.decode(ids[b, :n])  # NaN pixel in sample
+        assert "CURRENT GRIPPER: [0, 0]" in policy.tokenizer.decode(ids[b, :n])  # NaN pixel: the release's
         parsed = parse_generated(
             ids[b, n:length].tolist(), policy.tokenizer, policy.action_tokenizer, "emma_x"
         )
@@ -174,8 +177,42 @@ def test_gripper_pixel_reaches_the_prompt_on_the_224_grid(make_tiny, emma_datase
     batch = pre(raw)
     n0, n1 = batch[PROMPT_LENGTH].tolist()
     assert "CURRENT GRIPPER: [112, 56]" in policy.tokenizer.decode(batch[INPUT_IDS][0, :n0])
-    assert "CURRENT GRIPPER: [-1, -1]" in policy.tokenizer.decode(batch[INPUT_IDS][1, :n1])
+    assert "CURRENT GRIPPER: [0, 0]" in policy.tokenizer.decode(batch[INPUT_IDS][1, :n1])
     assert "NEXT GRIPPER: [168, 112]" in policy.tokenizer.decode(batch[INPUT_IDS][0, n0:])
+
+
+def test_an_unknown_gripper_is_prompted_as_the_release_does(make_tiny):
+    """The release's detector gives (-1, -1) and converts it with int(x * 224 / 256): `[0, 0]`, whose
+    first differing token is `▁[` (518), where `[-1, -1]` would start with `▁[-` (21069)."""
+    policy, pre, _ = make_tiny()
+    pack = next(step for step in pre.steps if isinstance(step, EmmaPackInputsStep))
+    assert UNKNOWN_ON_GRID == (int(-1 * 224 / 256), int(-1 * 224 / 256)) == (0, 0)
+    ids = pack.prompt_ids("put carrot on plate", None)
+    assert ids == emma_x_prompt_ids(policy.tokenizer, "put carrot on plate", [0, 0])
+    assert 21069 not in ids and ids.count(518) == 1
+
+
+def test_pixels_convert_to_the_grid_as_the_release_does_off_the_frame_too():
+    """int(x * 224 / 256) of the release's 256-frame pixels, negative and past 255 included."""
+    for x in range(-20, 280):
+        for y in (-9, -3, 0, 128, 255, 256, 275):
+            assert pixel_on_grid(torch.tensor([x / 256, y / 256])) == (int(x * 224 / 256), int(y * 224 / 256))
+    assert pixel_on_grid(torch.tensor([-10 / 256, -3 / 256])) == (-8, -2)  # truncated toward zero
+    assert pixel_on_grid(torch.tensor([float("nan"), 0.5])) is None and pixel_on_grid(None) is None
+
+
+def test_off_grid_pixels_reach_prompt_and_target_unclamped(make_tiny, emma_dataset):
+    policy, pre, _ = make_tiny()
+    raw = raw_batch(emma_dataset, [0])
+    raw[schema.GRIPPER_PX] = torch.tensor([[-10 / 256, -3 / 256]])
+    raw[schema.LOOKAHEAD_GRIPPER_PX] = torch.tensor([[-3 / 256, 262 / 256]])  # the release's [-2, 229]
+    batch = pre(raw)
+    n = int(batch[PROMPT_LENGTH][0])
+    assert "CURRENT GRIPPER: [-8, -2]" in policy.tokenizer.decode(batch[INPUT_IDS][0, :n])
+    target = batch[INPUT_IDS][0, n : int(batch[ATTENTION_MASK][0].sum())].tolist()
+    assert "NEXT GRIPPER: [-2, 229]" in policy.tokenizer.decode(target)
+    parsed = parse_generated(target, policy.tokenizer, policy.action_tokenizer, "emma_x")
+    assert parsed.gripper_next == (-2, 229) and parsed.complete
 
 
 def test_pack_step_serialises_plain_values_only(make_tiny):

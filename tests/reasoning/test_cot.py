@@ -236,6 +236,16 @@ def test_bins_follow_the_action_tokenizer():
     assert ids_to_bins(ids, AT) == [0, 255, 127] and bins_to_ids([0, 255, 127], AT) == ids
 
 
+def test_off_grid_look_ahead_is_written_and_parsed_as_the_release_writes_it(tok):
+    fields = CotFields(**{**ONE_STEP.__dict__, "gripper_next": (-2, 229)})
+    assert "NEXT GRIPPER: [-2, 229]\n" in target_text(tok, fields, "emma_x")
+    parsed = parse_generated(build_target(tok, fields, "emma_x").ids, tok, AT, "emma_x")
+    assert parsed.gripper_next == (-2, 229) and parsed.complete
+    for text in ("[-2, 2290000]", "[--2, 3]", "[1.5, 2]", "[1, 2, 3]", "[99999999, 1]"):
+        parsed = parse_text(f"NEXT GRIPPER: {text}\nPOLICIES:\n", "emma_x")
+        assert parsed.gripper_next is None and any("NEXT GRIPPER" in p for p in parsed.problems)
+
+
 def test_build_rejects_bad_fields(tok):
     with pytest.raises(ValueError):
         build_target(tok, CotFields(actions=[[1] * 6]), "emma_x")
@@ -255,7 +265,7 @@ def _check_types(parsed: ParsedReasoning) -> None:
     assert all(len(group) == 7 and all(0 <= b < 256 for b in group) for group in parsed.actions)
     for name in ("subtask", "reason", "movement", "task", "plan", "visible_objects", "move_reason", "move"):
         assert getattr(parsed, name) is None or isinstance(getattr(parsed, name), str)
-    assert parsed.gripper_next is None or all(0 <= v < EMMA_GRID for v in parsed.gripper_next)
+    assert parsed.gripper_next is None or all(isinstance(v, int) for v in parsed.gripper_next)
 
 
 _INTERESTING_IDS = [
@@ -293,7 +303,7 @@ def test_parser_never_raises(tok, text, ids, cot_format):
 
 
 _WORDS = st.text(alphabet="abcXYZ019 ,.'-()[]é中🙂", max_size=30).map(str.strip)
-_GRID = st.integers(0, EMMA_GRID - 1)
+_GRID = st.integers(-40, EMMA_GRID + 40)  # the release writes off-frame look-ahead points unclamped
 
 
 @st.composite

@@ -67,7 +67,7 @@ def test_openvla_prompt_string():
 
 def test_emma_x_prompt_string_keeps_the_space_after_instruction_and_the_case():
     assert emma_x_prompt("put carrot on plate", [105, 74]) == EMMA_X_TEXT
-    assert emma_x_prompt("Put Carrot", (-1, -1)).endswith("\nPut Carrot\nCURRENT GRIPPER: [-1, -1]\nOut:")
+    assert emma_x_prompt("Put Carrot", (-9, -3)).endswith("\nPut Carrot\nCURRENT GRIPPER: [-9, -3]\nOut:")
 
 
 def test_emma_x_gripper_must_be_two_ints():
