@@ -44,7 +44,8 @@ from benchlib import DOC, machine, publish
 from tqdm.auto import tqdm
 
 from lerobot_emma.envs.recorder import ExpertActor, rollout
-from lerobot_emma.processor_emma import ACTION_MASK
+from lerobot_emma.processor_emma import ACTION_MASK, INPUT_IDS
+from lerobot_emma.reasoning.cot import ACTION_DIM
 
 REPO_ID = "local/sim_study"
 IMG = DOC.parent / "img" / "sim_study.png"
@@ -64,7 +65,6 @@ ABLATIONS = {
         "--policy.without_grounded_reasoning=true",
     ],
 }
-PARSE_SAMPLE = 24  # frames generated greedily per Emma-X variant for the parse rate
 
 
 def normalization_mapping(action_mode: str) -> dict[str, str]:
@@ -195,8 +195,8 @@ class Study:
     # ------------------------------------------------------------------------- 4. open loop
 
     def open_loop(self, variant: str) -> dict:
-        """Action-token accuracy over every training frame (teacher forcing, as in training) and the parse
-        rate of greedy generations on a sample of them."""
+        """On the training frames: action-token accuracy with teacher forcing (as in training), and greedy
+        generation from the prompt alone (as in closed loop, `_greedy`)."""
         cached = self.out / "open_loop" / f"{slug(variant)}.json"
         if cached.exists():
             return json.loads(cached.read_text())
@@ -209,6 +209,8 @@ class Study:
 
         checkpoint = self.checkpoint(variant)
         policy = EmmaPolicy.from_pretrained(checkpoint).eval()
+        if self.args.max_new_tokens:  # the evaluation's generation budget
+            policy.config.max_new_tokens = self.args.max_new_tokens
         pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
         meta = LeRobotDataset(REPO_ID, root=self.demos).meta
         delta = resolve_delta_timestamps(policy.config, meta)
@@ -222,25 +224,44 @@ class Study:
                 n_action = int(processed[ACTION_MASK].sum())
                 correct += stats["action_accuracy"] * n_action
                 total += n_action
-        result = {"action_accuracy": correct / total, "parse_rate": None}
-        if policy.config.cot_format != "openvla":
-            result["parse_rate"] = self._parse_rate(policy, pre, dataset)
+            result = {"action_accuracy": correct / total, **self._greedy(policy, pre, dataset)}
         cached.parent.mkdir(parents=True, exist_ok=True)
         cached.write_text(json.dumps(result))
         return result
 
     @staticmethod
-    def _parse_rate(policy, pre, dataset) -> float:
-        """Share of greedy generations (evenly spaced training frames, no targets given) that parse."""
+    def _greedy(policy, pre, dataset) -> dict:
+        """Greedy generation on every training frame from its prompt alone (the frame's targets are cut
+        off), as the policy acts in closed loop: the share of frames whose action is the demonstration's
+        (every bin), the first frame of each episode where it is not (None: none), and for the reasoning
+        formats how often the generated text parsed completely. A policy that reproduces every frame of a
+        demonstration reproduces the demonstration in the (deterministic) simulator."""
         from lerobot.utils.collate import lerobot_collate_fn
 
-        picks = np.linspace(0, len(dataset) - 1, min(PARSE_SAMPLE, len(dataset))).round().astype(int)
-        parsed = 0
-        for index in picks:
-            policy.reset()  # the prompt is cut at its end: the frame's targets are not seen
-            policy.select_action(pre(lerobot_collate_fn([dataset[int(index)]])))
+        from lerobot_emma.reasoning.gripper_conventions import transform_gripper
+
+        tokens = policy.action_tokenizer
+        exact, parsed, first_miss = 0, 0, {}
+        for index in tqdm(range(len(dataset)), desc="greedy", unit="frame", leave=False):
+            item = dataset[index]
+            batch = pre(lerobot_collate_fn([item]))
+            label_ids = batch[INPUT_IDS][0][batch[ACTION_MASK][0]][:ACTION_DIM]
+            wanted = transform_gripper(tokens.decode(label_ids), policy.config.gripper_transform)
+            policy.reset()
+            action = policy.select_action(batch)[0].cpu()
+            hit = bool(torch.allclose(action, wanted.float(), atol=1e-4))
+            exact += hit
             parsed += policy.last_reasoning[0].complete
-        return parsed / len(picks)
+            episode, frame = int(item["episode_index"]), int(item["frame_index"])
+            first_miss.setdefault(episode, None)
+            if not hit and first_miss[episode] is None:
+                first_miss[episode] = frame
+        reasoning = policy.config.cot_format != "openvla"
+        return {
+            "greedy_exact": exact / len(dataset),
+            "first_miss": first_miss,
+            "parse_rate": parsed / len(dataset) if reasoning else None,
+        }
 
     # ------------------------------------------------------------------------------ 5. eval
 
@@ -464,8 +485,8 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"- date: {dt.date.today()}; machine: {machine(args.device)}",
         f"- command: `python scripts/sim_study.py {' '.join(sys.argv[1:])}`",
         f"- task `{args.task}`; layouts: {sets}; {args.demos_per_layout} demos per training layout "
-        f"(no-op frames dropped; DART noise std {args.action_noise} m on the repeats), PNG frames; actions "
-        f"scaled by {args.action_normalization}",
+        "(no-op frames dropped, the rest replayed without the waits; DART noise std "
+        f"{args.action_noise} m on the repeats), PNG frames; actions scaled by {args.action_normalization}",
         f"- training: `lerobot-train`, backbone `{args.backbone}` ({args.dtype}, lora_rank "
         f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
         "after "
@@ -473,28 +494,38 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"{args.seed}; eval: `lerobot-eval --env.type=simpler_bridge`, batch {args.eval_batch_size}, one "
         "episode per layout (seed = layout)",
         "",
-        "| variant | layouts | success | open-loop action-token accuracy | generations parsed | training | "
-        "eval s/episode |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | layouts | success | action-token accuracy, teacher-forced | greedy actions exact | "
+        "generations parsed | training | eval s/episode |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         wins, n = sum(row["successes"].values()), len(row["successes"])
         accuracy = f"{row['action_accuracy']:.1%}" if "action_accuracy" in row else "-"
+        greedy = f"{row['greedy_exact']:.1%}" if "greedy_exact" in row else "-"
         parse = f"{row['parse_rate']:.0%}" if row.get("parse_rate") is not None else "-"
         train = f"{row['train_s'] / 60:.1f} min" if "train_s" in row else "-"
         eval_s = f"{row['s_per_episode']:.1f}" if "s_per_episode" in row else "-"
         lines.append(
-            f"| {row['variant']} | {row['layouts']} | {wins}/{n} ({wins / n:.0%}) | {accuracy} | {parse} | "
-            f"{train} | {eval_s} |"
+            f"| {row['variant']} | {row['layouts']} | {wins}/{n} ({wins / n:.0%}) | {accuracy} | {greedy} | "
+            f"{parse} | {train} | {eval_s} |"
         )
     failed = {
         row["variant"]: [k for k, ok in row["successes"].items() if not ok]
         for row in rows
         if row["layouts"] == "train"
     }
+    misses = {
+        row["variant"]: [row["first_miss"][k] for k in sorted(row["first_miss"], key=int)]
+        for row in rows
+        if row["layouts"] == "train" and "first_miss" in row
+    }
     lines += [
         "",
         "Failed training layouts: " + "; ".join(f"{v}: {ids or 'none'}" for v, ids in failed.items()),
+        "",
+        "Greedy actions (training frames, prompt only, as in closed loop): the first frame of each training "
+        "episode whose action is not the demonstration's (None: every frame exact): "
+        + "; ".join(f"{v}: {frames}" for v, frames in misses.items()),
     ]
     return "\n".join(lines)
 

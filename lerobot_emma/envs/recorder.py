@@ -93,6 +93,16 @@ class Rollout:
     success: bool
 
 
+@dataclass
+class Step:
+    """One recorded step: the observation, the label, what the env was sent, the expert's phase."""
+
+    observation: dict[str, Any]
+    action: np.ndarray
+    executed: np.ndarray
+    phase: str | None
+
+
 def is_noop(action: np.ndarray, previous_gripper: float | None) -> bool:
     """An action that neither moves the arm nor changes the gripper command (the expert waiting)."""
     arm_still = not np.any(action[:6])
@@ -105,44 +115,67 @@ def rollout(
     """Run one seeded episode until the env ends it, the actor is done (`actor.done`) or `max_steps`;
     success is the task's own check after the last executed action.
 
-    `drop_noops`: frames whose action is a no-op (`is_noop`) are executed but not recorded, as OpenVLA's
-    LIBERO fine-tuning removed them: a policy cloned from demonstrations full of pauses learns to stand
-    still. An actor with `executed` (the expert with noise injection) says what is sent to the env.
+    `drop_noops`: the no-op actions (`is_noop`) are dropped, as OpenVLA's LIBERO fine-tuning did (a policy
+    cloned from demonstrations full of pauses learns to stand still), and the kept actions are replayed
+    from the same reset without the waits (`replay`): the frames and the success are the replay's. A
+    policy acting like the demonstration then sees exactly the recorded frames (the simulator is
+    deterministic), not frames of an arm that settled during waits the policy never makes. An actor with
+    `executed` (the expert with noise injection) says what is sent to the env.
     """
     if not env.include_gripper_pixel:
         raise ValueError("recording needs the gripper track: build the env with include_gripper_pixel=True")
     observation, info = env.reset(seed=seed)
     actor.reset(observation, env)
-    frames: dict[str, list] = {"images": [], "states": [], "actions": [], "gripper_px": [], "phases": []}
+    steps: list[Step] = []
     previous_gripper = None
     for _ in range(max_steps):
         action = np.asarray(actor.act(observation, env), dtype=np.float32)
         if getattr(actor, "done", False):  # nothing left to do: the episode ends before this no-op
             break
-        if not (drop_noops and is_noop(action, previous_gripper)):
-            frames["images"].append(observation["pixels"][env.camera_name])
-            frames["states"].append(observation["agent_pos"])
-            frames["gripper_px"].append(observation[GRIPPER_PX_KEY])
-            frames["actions"].append(action)
-            frames["phases"].append(getattr(actor, "phase", None))
+        noop = drop_noops and is_noop(action, previous_gripper)
         previous_gripper = float(action[6])
         executed = actor.executed(action) if hasattr(actor, "executed") else action
+        if not noop:
+            steps.append(Step(observation, action, executed, getattr(actor, "phase", None)))
         observation, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             break
-    phases = frames["phases"]
-    episode = Episode(
+    success = bool(info["is_success"])
+    if drop_noops:
+        observations, success = replay(env, seed, [step.executed for step in steps])
+        steps = [
+            dataclasses.replace(step, observation=seen)
+            for step, seen in zip(steps, observations, strict=True)
+        ]
+    return Rollout(_episode(env, seed, steps), success)
+
+
+def replay(env: SimplerBridgeEnv, seed: int, actions: list[np.ndarray]) -> tuple[list[dict], bool]:
+    """Execute `actions` from `reset(seed)`: the observation before each, and the task's success after
+    the last."""
+    observation, info = env.reset(seed=seed)
+    observations = []
+    for action in actions:
+        observations.append(observation)
+        observation, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return observations, bool(info["is_success"])
+
+
+def _episode(env: SimplerBridgeEnv, seed: int, steps: list[Step]) -> Episode:
+    phases = tuple(step.phase for step in steps)
+    return Episode(
         instruction=env.task_description,
-        states=np.stack(frames["states"]),
-        actions=np.stack(frames["actions"]),
-        images={env.camera_name: np.stack(frames["images"])},
+        states=np.stack([step.observation["agent_pos"] for step in steps]),
+        actions=np.stack([step.action for step in steps]),
+        images={env.camera_name: np.stack([step.observation["pixels"][env.camera_name] for step in steps])},
         fps=CONTROL_FPS,
         source=f"{SOURCE_PREFIX}{env.env_id}",
         episode_id=seed,
-        gripper_px=np.stack(frames["gripper_px"]),
-        phases=None if phases[0] is None else tuple(phases),
+        gripper_px=np.stack([step.observation[GRIPPER_PX_KEY] for step in steps]),
+        phases=None if phases[0] is None else phases,
     )
-    return Rollout(episode, bool(info["is_success"]))
 
 
 @dataclass
@@ -163,8 +196,9 @@ class RecordConfig:
     # Explicit seeds instead (then episodes_per_task and start_seed are ignored), e.g. '[0,24,48]' for
     # three demonstrations of layout 0.
     seeds: list[int] = field(default_factory=list)
-    # Record only the steps that move the arm or change the gripper command (`recorder.is_noop`); the
-    # waits are still executed. Behaviour cloning on demonstrations with pauses learns to stand still.
+    # Record only the steps that move the arm or change the gripper command (`recorder.is_noop`), the
+    # frames being those of the kept actions replayed without the waits (`recorder.rollout`). Behaviour
+    # cloning on demonstrations with pauses learns to stand still.
     drop_noops: bool = False
     # DART-style noise injection: std (metres, per axis) of Gaussian noise added to the executed
     # translation of a layout's repeats (seeds >= the layout count; the first pass over the layouts stays

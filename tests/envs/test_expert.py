@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_emma.envs.expert import PHASES
-from lerobot_emma.envs.recorder import ExpertActor, rollout
+from lerobot_emma.envs.recorder import ExpertActor, is_noop, replay, rollout
 
 
 def test_expert_solves_a_carrot_layout(carrot_env):
@@ -31,3 +31,25 @@ def test_expert_recovers_from_injected_noise_and_records_clean_labels(carrot_env
     np.testing.assert_array_equal(labels[:, 3:], sent[:, 3:])  # rotation and gripper untouched
     noise = sent[:, :3] - labels[:, :3]
     assert 0.002 < noise.std() < 0.008
+
+
+def test_dropping_noops_records_the_frames_a_policy_acting_like_the_demo_sees(carrot_env):
+    """The waits are dropped and the kept actions replayed without them: executing the recorded actions
+    from the reset reproduces every recorded state, which the expert's own run (with waits) would not."""
+    with_waits = rollout(carrot_env, ExpertActor(), seed=0, max_steps=60)
+    result = rollout(carrot_env, ExpertActor(), seed=0, max_steps=60, drop_noops=True)
+    assert result.success
+    episode = result.episode
+    assert not any(_noops(episode.actions))
+    assert len(episode) < len(with_waits.episode)
+    observations, success = replay(carrot_env, 0, list(episode.actions))
+    assert success
+    np.testing.assert_array_equal(np.stack([o["agent_pos"] for o in observations]), episode.states)
+    kept = ~np.array(_noops(with_waits.episode.actions))
+    np.testing.assert_array_equal(with_waits.episode.actions[kept], episode.actions)  # the same moves ...
+    assert not np.array_equal(with_waits.episode.states[kept], episode.states)  # ... seen from elsewhere
+
+
+def _noops(actions: np.ndarray) -> list[bool]:
+    previous = [None, *actions[:-1, 6]]
+    return [is_noop(action, gripper) for action, gripper in zip(actions, previous, strict=True)]

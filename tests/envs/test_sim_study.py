@@ -52,6 +52,8 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
         assert set(rows[variant, "train"]["successes"]) == {"0"}
         assert set(rows[variant, "held-out"]["successes"]) == {"1"}
         assert 0.0 <= rows[variant, "train"]["action_accuracy"] <= 1.0
+        assert 0.0 <= rows[variant, "train"]["greedy_exact"] <= 1.0
+        assert set(rows[variant, "train"]["first_miss"]) == {"0"}  # the one training episode
         assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
     assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
     ablated = json.loads(
