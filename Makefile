@@ -15,16 +15,22 @@ PYTHON312 := $(shell for p in python3.12 $$(pyenv root 2>/dev/null)/versions/3.1
 	$$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo "$$p"; break; }; done)
 
-.PHONY: install sim-setup record-expert sim-study demo test lint format bench bench-sim bench-train clean
+.PHONY: install install-test-extras sim-setup record-expert sim-study demo test lint format bench bench-sim bench-train clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install it (e.g. 'pyenv install 3.12') or put python3.12 on PATH"; exit 1; }
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) scripts/system_packages.py torchcodec
 	@touch $@
 
 install: $(VENV)/.installed
+
+# The optional extras that tests cover (their tests skip, saying why, without them); CI installs them.
+TEST_EXTRAS := gemini,viz
+install-test-extras: install
+	$(PY) -m pip install --quiet -e ".[dev,$(TEST_EXTRAS)]"
 
 # ManiSkill3 (SimplerEnv-Bridge tasks) + a software Vulkan + LIBERO; idempotent, never prompts.
 sim-setup: install

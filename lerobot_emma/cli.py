@@ -1,7 +1,9 @@
-"""Shared command-line parsing: draccus dataclass configs, like LeRobot's scripts."""
+"""Shared command-line plumbing: draccus dataclass configs (like LeRobot's scripts) and quiet output."""
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -20,3 +22,17 @@ def parse_config[T](config_class: type[T], args: Sequence[str] | None, prog: str
     """Parse `args` (default: the command line) into `config_class`; `--config_path=<yaml>` loads a file."""
     args = sys.argv[1:] if args is None else args
     return draccus.parse(config_class, args=[_underscored(a) for a in args], prog=prog)
+
+
+def setup_console() -> None:
+    """Warnings and errors only, from us and from the libraries that otherwise print per episode while
+    our progress bar runs: HF datasets' `Map` bars, FFmpeg's info lines (LeRobot hands FFmpeg's logging
+    back to its default callback after each video, at FFmpeg's level) and the SVT-AV1 encoder's banner
+    (its `SVT_LOG` level; 1 = errors)."""
+    import av
+    import datasets
+
+    logging.basicConfig(level=logging.WARNING)
+    os.environ.setdefault("SVT_LOG", "1")
+    datasets.disable_progress_bars()
+    av.logging.set_libav_level(av.logging.WARNING)

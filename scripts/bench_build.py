@@ -27,8 +27,8 @@ from PIL import Image
 from lerobot_emma import schema
 from lerobot_emma.bridge import iter_records, iter_rlds_candidates
 from lerobot_emma.bridge.tfrecord import Example, frame_record
-from lerobot_emma.build import BuildConfig, build
-from lerobot_emma.build.frames import camera_frames, episode_frames
+from lerobot_emma.convert import BuildConfig, build
+from lerobot_emma.convert.frames import camera_frames, episode_frames
 from lerobot_emma.labels import label_trajectory
 from lerobot_emma.paths import bridge_rlds_sample_dir
 

@@ -20,11 +20,11 @@ import sys
 import time
 
 from benchlib import machine, publish
-from tqdm.auto import tqdm
 
 from lerobot_emma.envs import TASKS, SimplerBridgeEnvConfig
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv, SimSetupError, check_sim_setup
 from lerobot_emma.envs.recorder import ExpertActor, rollout
+from lerobot_emma.progress import progress
 
 STAND_INS = {
     "put_eggplant_in_basket": "stand-in assets: untextured eggplant, box-collider sink (see PROVENANCE.md)"
@@ -40,7 +40,7 @@ def bench_task(task: str, seeds: list[int]) -> dict:
     build_s = time.perf_counter() - started
     successes, steps, rollout_s = 0, 0, 0.0
     try:
-        for seed in tqdm(seeds, desc=task, unit="episode"):
+        for seed in progress(seeds, desc=task, unit="episode"):
             started = time.perf_counter()
             result = rollout(env, ExpertActor(), seed, env_cfg.episode_length)
             rollout_s += time.perf_counter() - started

@@ -33,7 +33,7 @@ def command(lr: str, steps: int) -> list[str]:
         sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=emma", "--policy.backbone=tiny",
         "--policy.dtype=float32", "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--policy.optimizer_lr={lr}", "--dataset.repo_id=local/bridge_sample_emma",
-        f"--dataset.root={DATASET}", "--dataset.video_backend=pyav", f"--steps={steps}", "--batch_size=8",
+        f"--dataset.root={DATASET}", f"--steps={steps}", "--batch_size=8",
         "--num_workers=0", "--log_freq=10", "--save_checkpoint=false", "--seed=1000",
         f"--output_dir={output}",
     ]  # fmt: skip

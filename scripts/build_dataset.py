@@ -5,7 +5,7 @@ python scripts/build_dataset.py --data_dir=<RLDS folder> --root=outputs/datasets
 
 import sys
 
-from lerobot_emma.build.cli import main
+from lerobot_emma.convert.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -24,6 +24,8 @@ import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from system_packages import SetupError, apt_install, missing_packages, run
+
 ROOT = Path(__file__).resolve().parent.parent
 SYSTEM_PACKAGES = ["libvulkan1", "mesa-vulkan-drivers", "vulkan-tools", "libosmesa6", "libglfw3"]
 BACKPORT_PACKAGES = ["mesa-vulkan-drivers", "libdrm2", "libdrm-amdgpu1"]
@@ -32,36 +34,8 @@ ASSET_CHECKS = ["data/robots/widowx/wx250s.urdf", "data/tasks/bridge_v2_real2sim
 LIB_DIR = "usr/lib/x86_64-linux-gnu"
 
 
-class SetupError(RuntimeError):
-    """A step that cannot be completed; the message says what to do."""
-
-
 def step(message: str) -> None:
     print(f"[sim-setup] {message}", flush=True)
-
-
-def run(cmd: list[str], **kwargs) -> subprocess.CompletedProcess:
-    result = subprocess.run(cmd, capture_output=True, text=True, **kwargs)
-    if result.returncode != 0:
-        raise SetupError(f"`{' '.join(cmd)}` failed ({result.returncode}):\n{result.stderr.strip()[-2000:]}")
-    return result
-
-
-def as_root(cmd: list[str]) -> list[str]:
-    """`cmd` as root: directly, else through non-interactive sudo, else a clear error."""
-    if os.geteuid() == 0:
-        return cmd
-    if shutil.which("sudo") and subprocess.run(["sudo", "-n", "true"], capture_output=True).returncode == 0:
-        return ["sudo", "-n", *cmd]
-    raise SetupError(f"root is needed to run: {' '.join(cmd)} (run it yourself, then re-run sim-setup)")
-
-
-def missing_packages(packages: list[str]) -> list[str]:
-    def installed(name: str) -> bool:
-        query = subprocess.run(["dpkg-query", "-W", "-f=${Status}", name], capture_output=True, text=True)
-        return query.returncode == 0 and query.stdout.endswith("installed")
-
-    return [p for p in packages if not installed(p)]
 
 
 def install_system_packages() -> None:
@@ -70,9 +44,7 @@ def install_system_packages() -> None:
         step("system packages: present")
         return
     step(f"system packages: installing {' '.join(missing)}")
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    run(as_root(["apt-get", "update", "-qq"]), env=env)
-    run(as_root(["apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing]), env=env)
+    apt_install(missing)
 
 
 def debian_codename() -> str:

@@ -41,10 +41,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from benchlib import DOC, machine, publish
-from tqdm.auto import tqdm
 
 from lerobot_emma.envs.recorder import ExpertActor, rollout
 from lerobot_emma.processor_emma import ACTION_MASK, INPUT_IDS
+from lerobot_emma.progress import progress
 from lerobot_emma.reasoning.cot import ACTION_DIM
 
 REPO_ID = "local/sim_study"
@@ -218,7 +218,7 @@ class Study:
         loader = torch.utils.data.DataLoader(dataset, batch_size=32, collate_fn=lerobot_collate_fn)
         correct = total = 0.0
         with torch.no_grad():
-            for batch in tqdm(loader, desc=f"open loop {variant}", unit="batch", leave=False):
+            for batch in progress(loader, desc=f"open loop {variant}", unit="batch"):
                 processed = pre(batch)
                 _, stats = policy.forward(processed)
                 n_action = int(processed[ACTION_MASK].sum())
@@ -242,7 +242,7 @@ class Study:
 
         tokens = policy.action_tokenizer
         exact, parsed, first_miss = 0, 0, {}
-        for index in tqdm(range(len(dataset)), desc="greedy", unit="frame", leave=False):
+        for index in progress(range(len(dataset)), desc="greedy", unit="frame"):
             item = dataset[index]
             batch = pre(lerobot_collate_fn([item]))
             label_ids = batch[INPUT_IDS][0][batch[ACTION_MASK][0]][:ACTION_DIM]
@@ -324,7 +324,7 @@ class Study:
         tokens = f"expert, {self.args.action_normalization} + {self.args.n_action_bins}-bin tokens"
         result: dict[str, dict[int, bool]] = {"expert": {}, tokens: {}}
         try:
-            for seed in tqdm(layout_ids, desc="reference rollouts", unit="layout"):
+            for seed in progress(layout_ids, desc="reference rollouts", unit="layout"):
                 result["expert"][seed] = rollout(env, ExpertActor(), seed, env_cfg.episode_length).success
                 quantised_run = rollout(env, quantised, seed, env_cfg.episode_length)
                 result[tokens][seed] = quantised_run.success

@@ -20,6 +20,7 @@ from lerobot_emma.annotate.config import AnnotationRequest, AnnotationResult, An
 from lerobot_emma.annotate.heuristic import heuristic_annotation
 from lerobot_emma.annotate.parse import InvalidAnswer, parse_answer
 from lerobot_emma.annotate.prompt import Prompt, build_prompt, retry_feedback
+from lerobot_emma.progress import LineProgress, progress
 
 logger = logging.getLogger(__name__)
 DRY_RUN = "dry run"
@@ -73,7 +74,7 @@ def annotate_many(
     stats = stats if stats is not None else AnnotationStats()
     annotator = _Annotator(config)
     total = len(requests) if hasattr(requests, "__len__") else None
-    bar = tqdm(total=total, desc="annotate", unit="episode", disable=not config.progress)
+    bar = progress(total=total, desc="annotate", unit="episode", disable=not config.progress)
     pool = ThreadPoolExecutor(config.concurrency, thread_name_prefix="annotate")
     pending: deque[Future[AnnotationResult]] = deque()
     try:
@@ -89,7 +90,7 @@ def annotate_many(
         annotator.close()
 
 
-def _report(result: AnnotationResult, stats: AnnotationStats, bar: tqdm) -> AnnotationResult:
+def _report(result: AnnotationResult, stats: AnnotationStats, bar: tqdm | LineProgress) -> AnnotationResult:
     stats.add(result)
     bar.set_postfix(ok=stats.ok, failed=stats.failed, cached=stats.cached, refresh=False)
     bar.update(1)

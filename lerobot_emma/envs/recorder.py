@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
 import math
 import sys
 from collections.abc import Iterator
@@ -25,9 +24,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from lerobot_emma.build import BuildConfig, BuildSummary, build
-from lerobot_emma.build.episodes import SkipEpisode
-from lerobot_emma.cli import parse_config
+from lerobot_emma.cli import parse_config, setup_console
+from lerobot_emma.convert import BuildConfig, BuildSummary, build
+from lerobot_emma.convert.episodes import SkipEpisode
 from lerobot_emma.envs.expert import BridgeExpert, expert_config
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv, SimSetupError, check_sim_setup
 from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, SimplerBridgeEnvConfig
@@ -324,9 +323,9 @@ def record_expert(cfg: RecordConfig) -> BuildSummary:
 
 def main(args: list[str] | None = None) -> int:
     """`emma-record-expert`: exit status 1 when nothing was written (or the simulator is not set up)."""
-    from lerobot_emma.build.cli import print_episodes, print_summary
+    from lerobot_emma.convert.cli import print_episodes, print_summary
 
-    logging.basicConfig(level=logging.WARNING)
+    setup_console()
     cfg = parse_config(RecordConfig, args, prog="emma-record-expert")
     try:
         summary = record_expert(cfg)

@@ -96,6 +96,13 @@ def load_detector(config: GripperLocatorConfig) -> GripperDetector:
     )
 
 
+def no_detector_note(error: Exception) -> str:
+    """Why every track stays NaN: the loader's error, its first line only (transformers adds a paragraph
+    of advice on offline mode)."""
+    first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return f"no detector weights available: pixels left NaN ({type(error).__name__}: {first_line})"
+
+
 def _image_hw(episode: Episode, camera: str, config: GripperLocatorConfig) -> tuple[int, int]:
     frames = episode.images.get(camera)
     return config.image_hw if frames is None else tuple(frames.shape[1:3])
@@ -125,8 +132,7 @@ def _detect_all(
         try:
             detector = load_detector(config)
         except (OSError, ValueError) as error:  # offline without a local copy, or a bad id
-            note = f"no detector weights available offline: pixels left NaN ({type(error).__name__}: {error})"
-            return [None] * len(episodes), [note] * len(episodes)
+            return [None] * len(episodes), [no_detector_note(error)] * len(episodes)
     found, notes = [], []
     for episode in episodes:
         frames = episode.images.get(camera)

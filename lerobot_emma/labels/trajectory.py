@@ -13,7 +13,6 @@ from itertools import islice
 from multiprocessing.pool import AsyncResult
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from lerobot_emma.labels.gripper import binarize_gripper
 from lerobot_emma.labels.motion import MotionStyle, describe_motions, motion_vectors
@@ -24,6 +23,7 @@ from lerobot_emma.labels.segmentation import (
     segmentation_preset,
 )
 from lerobot_emma.labels.validation import ACTION_DIM, STATE_DIM, check_array, check_timestamps
+from lerobot_emma.progress import progress as progress_bar
 
 
 @dataclass(frozen=True)
@@ -160,7 +160,7 @@ def iter_label_trajectories(
     if total is None and hasattr(trajectories, "__len__"):
         total = len(trajectories)  # type: ignore[arg-type]
     failed = 0
-    with tqdm(total=total, desc="labelling", unit="traj", disable=not progress) as bar:
+    with progress_bar(total=total, desc="labelling", unit="traj", disable=not progress) as bar:
         for results in _chunk_results(_chunks(trajectories, chunk_size), config, workers):
             failed += sum(result.error is not None for result in results)
             bar.update(len(results))

@@ -4,6 +4,8 @@ emma-viz episode  --dataset <root or repo id> --episode N --out overlay.mp4   (o
 emma-viz segments --dataset <root or repo id> --episode N --out plot.png
 emma-viz rollout  --policy.path=<checkpoint> --env.type=simpler_bridge --env.task=... --output_dir=<dir>
                   (every `lerobot-eval` flag; `emma-viz rollout --help` lists them)
+emma-viz lerobot  --repo-id <id> --root <folder> --episode-index N [--save 1 --output-dir <dir>]
+                  (LeRobot's `lerobot-dataset-viz`, every flag, on datasets with language columns)
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ def parser() -> argparse.ArgumentParser:
     commands.add_parser(
         "rollout", help="rollout video with what the policy said at each step (takes lerobot-eval's flags)"
     )
+    commands.add_parser("lerobot", help="LeRobot's rerun/foxglove viewer (takes lerobot-dataset-viz's flags)")
     return root
 
 
@@ -80,10 +83,29 @@ def _rollout(argv: list[str]) -> int:
     return 0
 
 
+def _lerobot_viewer(argv: list[str]) -> int:
+    """`emma-viz lerobot`: LeRobot's `lerobot-dataset-viz`, whose frames leave out the language columns.
+
+    LeRobot 0.6.1's viewer batches frames with torch's default collate, which cannot batch the LeRobot
+    language rows that `lerobot-annotate` and our builder write (`None` fields, per-frame lists of
+    varying length); it fails on any such dataset, and it draws none of those rows anyway.
+    """
+    from lerobot.scripts import lerobot_dataset_viz as viewer
+
+    from lerobot_emma.viz.episode import WithoutLanguage
+
+    viewer.LeRobotDataset = WithoutLanguage
+    sys.argv = ["emma-viz lerobot", *argv]
+    viewer.main()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["rollout"]:
         return _rollout(argv[1:])
+    if argv[:1] == ["lerobot"]:
+        return _lerobot_viewer(argv[1:])
     args = parser().parse_args(argv)
     try:
         written = args.run(args)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from lerobot.datasets.language import LANGUAGE_EVENTS, LANGUAGE_PERSISTENT
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
 from lerobot_emma import schema
@@ -30,6 +31,16 @@ class EpisodeView:
     @property
     def segment_starts(self) -> np.ndarray:
         return np.flatnonzero(np.diff(self.segment_ids, prepend=-1) != 0)
+
+
+class WithoutLanguage(LeRobotDataset):
+    """A LeRobotDataset whose frames leave out LeRobot's language columns (for LeRobot's viewer)."""
+
+    def __getitem__(self, index: int) -> dict:
+        item = super().__getitem__(index)
+        for key in (LANGUAGE_PERSISTENT, LANGUAGE_EVENTS):
+            item.pop(key, None)
+        return item
 
 
 def _open_dataset(dataset: str, episode: int) -> LeRobotDataset:

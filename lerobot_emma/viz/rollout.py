@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from PIL import Image
-from tqdm import tqdm
 
 from lerobot_emma.processor_emma import EMMA_GRID
+from lerobot_emma.progress import progress
 from lerobot_emma.reasoning.cot import ParsedReasoning
 from lerobot_emma.viz.overlay import annotated_frame, caption_lines, same_size, segment_colour
 from lerobot_emma.viz.video import write_video
@@ -229,7 +229,7 @@ def rollout_viz(cfg: RolloutVizConfig) -> Path:
     fps = cfg.fps or float(getattr(cfg.env, "fps", 5))
     records = []
     try:
-        for episode in tqdm(range(cfg.eval.n_episodes), desc="rollouts", unit="episode"):
+        for episode in progress(range(cfg.eval.n_episodes), desc="rollouts", unit="episode"):
             seed = None if cfg.seed is None else cfg.seed + episode
             steps, success, task = run_episode(env, policy, (env_pre, env_post, pre, post), seed)
             records.append(write_rollout(steps, success, task, out_dir, episode, cfg.size, fps))

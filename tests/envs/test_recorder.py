@@ -10,9 +10,9 @@ import numpy as np
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_emma import schema
-from lerobot_emma.build import BuildConfig, build
-from lerobot_emma.build.episodes import KNOWN_TRACK, SkipEpisode
-from lerobot_emma.build.frames import PHASE
+from lerobot_emma.convert import BuildConfig, build
+from lerobot_emma.convert.episodes import KNOWN_TRACK, SkipEpisode
+from lerobot_emma.convert.frames import PHASE
 from lerobot_emma.episode import Episode, EpisodeCandidate, EpisodeSource
 from lerobot_emma.labels import label_trajectory
 

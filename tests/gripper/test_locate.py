@@ -113,7 +113,8 @@ def test_offline_without_weights_gives_nan_and_says_why():
     for method in ("detector", "projection"):
         track = locate_gripper(episodes[0], config=GripperLocatorConfig(method=method))
         assert np.isnan(track.pixels).all() and not track.detected.any()
-        assert track.note.startswith("no detector weights available offline: pixels left NaN (OSError")
+        assert track.note.startswith("no detector weights available: pixels left NaN (OSError")
+        assert "\n" not in track.note  # the loader's first line, not its paragraph of advice
 
 
 def test_missing_camera_frames_give_nan_with_a_note():

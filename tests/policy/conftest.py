@@ -10,7 +10,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy
 from policy_fixtures import tiny_config
 
-from lerobot_emma.build import BuildConfig, build
+from lerobot_emma.convert import BuildConfig, build
 from lerobot_emma.processor_emma import make_emma_pre_post_processors
 
 REPO_ID = "local/bridge_sample_emma"

@@ -143,7 +143,6 @@ def run_lerobot_train(base: Path, dataset_root: Path, output: Path, shared_dir: 
         "--policy.device=cpu",
         "--dataset.repo_id=local/bridge_sample_emma",
         f"--dataset.root={dataset_root}",
-        "--dataset.video_backend=pyav",
         f"--steps={STEPS}",
         "--batch_size=2",
         "--num_workers=0",

@@ -25,7 +25,6 @@ def lerobot_train(dataset_root: Path, shared_dir: Path, output: Path, *flags: st
         "--policy.push_to_hub=false",
         "--dataset.repo_id=local/bridge_sample_emma",
         f"--dataset.root={dataset_root}",
-        "--dataset.video_backend=pyav",
         "--num_workers=0",
         f"--output_dir={output}",
         *flags,

@@ -36,7 +36,6 @@ def train_command(dataset_root: Path, output: Path, steps: int, lr: float, log_f
         f"--policy.optimizer_lr={lr}",
         "--dataset.repo_id=local/bridge_sample_emma",
         f"--dataset.root={dataset_root}",
-        "--dataset.video_backend=pyav",
         f"--steps={steps}",
         "--batch_size=8",
         "--num_workers=0",

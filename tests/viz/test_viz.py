@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from lerobot_emma.build import BuildConfig, build
+from lerobot_emma.convert import BuildConfig, build
 from lerobot_emma.viz import EpisodeView, contact_sheet, render_episode, render_frame, segment_colour
 from lerobot_emma.viz.cli import main
 

@@ -16,8 +16,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_emma import schema
 from lerobot_emma.bridge import read_rlds
-from lerobot_emma.build import BuildConfig, build, merge, read_report
-from lerobot_emma.build.cli import main
+from lerobot_emma.convert import BuildConfig, build, merge, read_report
+from lerobot_emma.convert.cli import main
 
 REPO = "local/bridge_emma"
 
@@ -54,7 +54,7 @@ def test_resume_after_kill_9_neither_loses_nor_duplicates(bridge_rlds_sample: Pa
         "--episodes_per_part=1",
     ]
     process = subprocess.Popen(
-        [sys.executable, "-m", "lerobot_emma.build.cli", *args],
+        [sys.executable, "-m", "lerobot_emma.convert.cli", *args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "HF_HUB_OFFLINE": "1"},

@@ -17,9 +17,9 @@ from tfrecord_edits import black_primary_camera, nan_state, short_actions
 
 from lerobot_emma import schema
 from lerobot_emma.bridge import read_rlds
-from lerobot_emma.build import BuildConfig, build, read_report
-from lerobot_emma.build.cli import main
-from lerobot_emma.build.finish import persistent_rows
+from lerobot_emma.convert import BuildConfig, build, read_report
+from lerobot_emma.convert.cli import main
+from lerobot_emma.convert.finish import persistent_rows
 from lerobot_emma.labels import parse_motion_plan
 
 

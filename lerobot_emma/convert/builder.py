@@ -23,13 +23,12 @@ from pathlib import Path
 
 from lerobot.datasets.aggregate import aggregate_datasets
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from tqdm.auto import tqdm
 
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
 from lerobot_emma.bridge import iter_raw_candidates, iter_rlds_candidates
-from lerobot_emma.build.card import card_kwargs, write_card
-from lerobot_emma.build.episodes import (
+from lerobot_emma.convert.card import card_kwargs, write_card
+from lerobot_emma.convert.episodes import (
     EpisodeSettings,
     PreparedEpisode,
     SkipEpisode,
@@ -38,12 +37,13 @@ from lerobot_emma.build.episodes import (
     gripper_stream,
     prepared_stream,
 )
-from lerobot_emma.build.finish import finish_dataset
-from lerobot_emma.build.frames import extra_features
+from lerobot_emma.convert.finish import finish_dataset
+from lerobot_emma.convert.frames import extra_features
 from lerobot_emma.episode import EpisodeCandidate, EpisodeSource
 from lerobot_emma.gripper import GripperLocatorConfig
 from lerobot_emma.labels import LabelConfig
 from lerobot_emma.paths import bridge_rlds_sample_dir
+from lerobot_emma.progress import progress
 
 REPORT = "emma_build_report.json"
 MANIFEST = "emma_part.json"
@@ -266,7 +266,7 @@ def write_parts(cfg: BuildConfig, parts_dir: Path, source: EpisodeSource | None 
     todo = (c for c in _candidates(cfg, source) if c.ordinal not in done)
     prepared = gripper_stream(prepared_stream(todo, _settings(cfg)), cfg.gripper_locator, cfg.cameras[0])
     stream = annotated_stream(prepared, _annotator(cfg))
-    with tqdm(desc=f"building {cfg.dataset_root.name}", unit="episode") as bar:
+    with progress(desc=f"building {cfg.dataset_root.name}", unit="episode") as bar:
         for item in stream:
             if cfg.limit is not None and converted >= cfg.limit:
                 break

@@ -10,7 +10,7 @@ from vlm_fixtures import FakeVLM, Reply
 
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
-from lerobot_emma.build import BuildConfig, build, read_report
+from lerobot_emma.convert import BuildConfig, build, read_report
 from lerobot_emma.gripper import GripperLocatorConfig
 
 

@@ -15,10 +15,11 @@ import numpy as np
 
 from lerobot_emma.annotate import AnnotationRequest, AnnotatorConfig, annotate_many
 from lerobot_emma.bridge import CorruptRecordError
-from lerobot_emma.build.frames import SegmentText, camera_frames, episode_frames, relabel_actions
+from lerobot_emma.convert.frames import SegmentText, camera_frames, episode_frames, relabel_actions
 from lerobot_emma.episode import Episode, EpisodeCandidate
 from lerobot_emma.gripper import GripperLocatorConfig, load_detector, locate_gripper
 from lerobot_emma.gripper.detector import GripperDetector
+from lerobot_emma.gripper.locate import no_detector_note
 from lerobot_emma.labels import LabelConfig, TrajectoryLabels, label_trajectory
 
 
@@ -119,7 +120,7 @@ def _detector(config: GripperLocatorConfig) -> tuple[GripperDetector | None, str
     try:
         return load_detector(config), ""
     except (OSError, ValueError) as error:  # offline without a local copy, or a bad model id
-        return None, f"no detector weights available: pixels left NaN ({type(error).__name__}: {error})"
+        return None, no_detector_note(error)
 
 
 def gripper_stream(

@@ -8,7 +8,6 @@ emma-merge-datasets --inputs='[<root>/shard-00000-of-00004, ...]' --output=<merg
 
 from __future__ import annotations
 
-import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_emma.build.builder import REPORT, BuildConfig, BuildSummary, build, merge, read_report
-from lerobot_emma.cli import parse_config
+from lerobot_emma.cli import parse_config, setup_console
+from lerobot_emma.convert.builder import REPORT, BuildConfig, BuildSummary, build, merge, read_report
 from lerobot_emma.labels import segment_timeline
 from lerobot_emma.schema import SEGMENT_INDEX
 
@@ -51,7 +50,7 @@ def print_episodes(root: Path, repo_id: str, show: int = 10) -> None:
 
 def main(args: list[str] | None = None) -> int:
     """Exit status 1 only when nothing could be converted."""
-    logging.basicConfig(level=logging.WARNING)
+    setup_console()
     cfg = parse_config(BuildConfig, args, prog="emma-build-dataset")
     summary = build(cfg)
     print_summary(summary)
@@ -71,7 +70,7 @@ class MergeConfig:
 
 
 def merge_main(args: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING)
+    setup_console()
     cfg = parse_config(MergeConfig, args, prog="emma-merge-datasets")
     if not cfg.inputs:
         raise SystemExit("--inputs must list the shard datasets to merge")

@@ -1,5 +1,5 @@
 """Episodes -> LeRobotDataset v3 with the Emma columns: parts, shards, resume, skip report, card, push."""
 
-from lerobot_emma.build.builder import BuildConfig, BuildSummary, build, merge, read_report
+from lerobot_emma.convert.builder import BuildConfig, BuildSummary, build, merge, read_report
 
 __all__ = ["BuildConfig", "BuildSummary", "build", "merge", "read_report"]
