@@ -42,6 +42,11 @@ def shard_paths(data_dir: str | Path, split: str = "train") -> list[tuple[Path, 
     Checking up front means a partial download is reported before hours of conversion, not at its end.
     """
     data_dir = Path(data_dir)
+    if not (data_dir / "dataset_info.json").is_file():
+        raise FileNotFoundError(
+            f"{data_dir}: no dataset_info.json; the RLDS folder is the version folder that holds it and the "
+            "TFRecord shards (for example .../bridge_dataset/1.0.0)"
+        )
     info = json.loads((data_dir / "dataset_info.json").read_text())
     splits = {entry["name"]: entry for entry in info["splits"]}
     if split not in splits:

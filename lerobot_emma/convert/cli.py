@@ -49,10 +49,14 @@ def print_episodes(root: Path, repo_id: str, show: int = 10) -> None:
 
 
 def main(args: list[str] | None = None) -> int:
-    """Exit status 1 only when nothing could be converted."""
+    """Exit status 1 when nothing could be converted, 2 when --data_dir is not a dataset folder."""
     setup_console()
     cfg = parse_config(BuildConfig, args, prog="emma-build-dataset")
-    summary = build(cfg)
+    try:
+        summary = build(cfg)
+    except (FileNotFoundError, NotADirectoryError) as error:  # a wrong --data_dir or --root
+        print(f"emma-build-dataset: {error}", file=sys.stderr)
+        return 2
     print_summary(summary)
     if summary.converted:
         print_episodes(summary.root, cfg.repo_id, show=10)

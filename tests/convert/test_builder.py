@@ -215,3 +215,11 @@ def test_raw_folders_convert_and_an_unsafe_pickle_is_skipped(tmp_path: Path):
 class _Shell:
     def __reduce__(self):
         return (os.system, ("true",))
+
+
+def test_cli_names_a_data_dir_without_dataset_info(tmp_path: Path, capsys):
+    from lerobot_emma.convert.cli import main
+
+    status = main([f"--data_dir={tmp_path}", f"--root={tmp_path / 'out'}"])
+    assert status == 2
+    assert f"{tmp_path}: no dataset_info.json" in capsys.readouterr().err
