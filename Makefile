@@ -75,9 +75,11 @@ bench: install
 bench-sim: install
 	$(PY) scripts/bench_expert.py
 
-# The training step before/after the supervised-positions LM head, on the sim study's demos.
+# The training step before/after the supervised-positions LM head, and with gradient checkpointing off/on,
+# on the sim study's demos.
 bench-train: install
 	$(PY) scripts/bench_train.py
+	$(PY) scripts/bench_checkpointing.py
 
 clean:
 	rm -rf $(VENV) .sim outputs .pytest_cache .ruff_cache

@@ -33,6 +33,9 @@ class EmmaConfig(PreTrainedConfig):
     # `declare-lab/Emma-X`) or a local folder in the same layout; `tiny` = a random `model.tiny_config()`
     # model (tests, demos; nothing to download).
     backbone: str = "openvla/openvla-7b"
+    # `tiny` only: decoder layers of the random Llama (hidden 64). 2 keeps tests fast; the sim study's
+    # policies fit their demonstrations far better with 4 (docs/simulation.md).
+    tiny_layers: int = 2
     # Llama-2 tokenizer: a folder holding `tokenizer.model` or the file itself. Empty = the backbone's
     # `tokenizer.model` (of a Hub id, only that file is downloaded), or for `tiny`
     # `$EMMA_SHARED/data/llama2_tokenizer/tokenizer.model` (there is no folder to look in).
@@ -112,6 +115,10 @@ class EmmaConfig(PreTrainedConfig):
     # - `all_linear`: OpenVLA's `all-linear` recipe: also the ViT blocks and the projector, but not the LM
     #   head and not the modules the forward never reads (last ViT block, SigLIP's pooling head).
     lora_targets: str = "llm"
+    # Training only: recompute the activations of the ViT blocks and the Llama layers in the backward pass
+    # instead of keeping them (`OpenVLAModel.set_gradient_checkpointing`), for the 7B on a GPU: activation
+    # memory for compute. Same loss and gradients; `scripts/bench_checkpointing.py` measures both.
+    gradient_checkpointing: bool = False
     # Images are fed as-is (the processor resizes/normalises like OpenVLA); state and action use q01/q99
     # bounds, i.e. OpenVLA's BOUNDS_Q99.
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -141,6 +148,8 @@ class EmmaConfig(PreTrainedConfig):
             raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {self.dtype!r}")
         if self.n_action_bins < 2:
             raise ValueError(f"n_action_bins must be >= 2, got {self.n_action_bins}")
+        if self.tiny_layers < 1:
+            raise ValueError(f"tiny_layers must be >= 1, got {self.tiny_layers}")
         if self.gripper_source not in GRIPPER_SOURCES:
             raise ValueError(f"gripper_source must be one of {GRIPPER_SOURCES}, got {self.gripper_source!r}")
         if self.reasoning_refresh not in REASONING_REFRESHES:

@@ -129,7 +129,7 @@ def reasoning_prefix(
 
 
 def build_backbone(config: EmmaConfig) -> OpenVLAModel:
-    """`tiny` -> random `tiny_config()` model; anything else -> `OpenVLAModel.from_pretrained`.
+    """`tiny` -> random `tiny_config()` model (`tiny_layers` deep); else `OpenVLAModel.from_pretrained`.
 
     The tiny weights come from a private RNG seeded with `TINY_SEED`: every build gives the same model
     (so a LoRA checkpoint of a tiny policy can rebuild its frozen base), and the global RNG is untouched.
@@ -138,7 +138,7 @@ def build_backbone(config: EmmaConfig) -> OpenVLAModel:
     if config.backbone == TINY_BACKBONE:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(TINY_SEED)
-            return OpenVLAModel.from_config(tiny_config(), dtype=dtype)
+            return OpenVLAModel.from_config(tiny_config(num_hidden_layers=config.tiny_layers), dtype=dtype)
     return OpenVLAModel.from_pretrained(config.backbone, dtype=dtype)
 
 
@@ -206,6 +206,7 @@ class EmmaPolicy(PreTrainedPolicy):
         if self.config.lora_rank:
             inject_adapter_in_model(self._lora_config(model), model)
             cast_adapter_dtype(model, adapter_name="default")
+        model.set_gradient_checkpointing(self.config.gradient_checkpointing)
         self.model = model
         self.action_tokenizer = ActionTokenizer(vocab_size=model.vocab_size, n_bins=self.config.n_action_bins)
 

@@ -167,6 +167,7 @@ class Study:
                 self.bin("lerobot-train"),
                 "--policy.type=emma",
                 f"--policy.backbone={a.backbone}",
+                f"--policy.tiny_layers={a.tiny_layers}",
                 f"--policy.dtype={a.dtype}",
                 f"--policy.device={a.device}",
                 f"--policy.lora_rank={a.lora_rank}",
@@ -421,6 +422,7 @@ def main() -> int:
     add("--num-workers", type=int, default=0, help="lerobot-train data workers (0: 2-core machines)")
     add("--seed", type=int, default=1000)
     add("--backbone", default="tiny", help="tiny, or a checkpoint such as openvla/openvla-7b")
+    add("--tiny-layers", type=int, default=4, help="decoder layers of the tiny backbone (ignored otherwise)")
     add("--lora-rank", type=int, default=0, help="internal LoRA rank (OpenVLA: 32); 0 = full fine-tuning")
     add("--device", default="cpu")
     add("--dtype", default="float32")
@@ -479,6 +481,7 @@ def main() -> int:
 def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, list[int]]) -> str:
     """The docs/benchmarks.md section."""
     sets = ", ".join(f"{name} {layouts_label(ids)}" for name, ids in layout_sets.items())
+    layers = f" with {args.tiny_layers} decoder layers" if args.backbone == "tiny" else ""
     lines = [
         "## Closed-loop study in the Bridge sim (`scripts/sim_study.py`)",
         "",
@@ -487,7 +490,7 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"- task `{args.task}`; layouts: {sets}; {args.demos_per_layout} demos per training layout "
         "(no-op frames dropped, the rest replayed without the waits; DART noise std "
         f"{args.action_noise} m on the repeats), PNG frames; actions scaled by {args.action_normalization}",
-        f"- training: `lerobot-train`, backbone `{args.backbone}` ({args.dtype}, lora_rank "
+        f"- training: `lerobot-train`, backbone `{args.backbone}`{layers} ({args.dtype}, lora_rank "
         f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
         "after "
         f"{args.warmup_steps} warm-up steps, action-input noise {args.action_input_noise_bins} bins, seed "

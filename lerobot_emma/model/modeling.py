@@ -130,6 +130,16 @@ class OpenVLAModel(nn.Module):
         for _, parameter in self.vision_backbone.unused_parameters():
             parameter.requires_grad_(False)
 
+    def set_gradient_checkpointing(self, enabled: bool) -> None:
+        """Recompute the ViT blocks' and the Llama layers' activations in the backward pass instead of
+        keeping them: less activation memory for about one more forward pass of compute."""
+        for vit in self.vision_backbone.featurizers():
+            vit.set_grad_checkpointing(enabled)
+        if enabled:
+            self.language_model.gradient_checkpointing_enable({"use_reentrant": False})
+        else:
+            self.language_model.gradient_checkpointing_disable()
+
     # --- forward ----------------------------------------------------------------------------------------
 
     def embed_image(self, pixel_values: torch.Tensor) -> torch.Tensor:

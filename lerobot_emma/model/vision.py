@@ -18,6 +18,7 @@ import torch
 from timm.layers import LayerScale as TimmLayerScale
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from lerobot_emma.model.configuration import FeaturizerSpec
 
@@ -68,8 +69,9 @@ def penultimate_patch_features(vit: VisionTransformer, images: torch.Tensor) -> 
     else:  # SigLIP (no prefix tokens), CLIP-style ViTs
         x = torch.cat([*prefix, x], dim=1) + vit.pos_embed
     x = vit.norm_pre(vit.pos_drop(x))  # [B, prefix + N, D]
+    recompute = vit.grad_checkpointing and torch.is_grad_enabled()  # timm's `set_grad_checkpointing`
     for block in vit.blocks[:-1]:
-        x = block(x)
+        x = checkpoint(block, x, use_reentrant=False) if recompute else block(x)
     return x[:, vit.num_prefix_tokens :]
 
 
