@@ -51,7 +51,7 @@ from torch import Tensor, nn
 
 from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
-from lerobot_emma.model.configuration import OpenVLAConfig, tiny_config
+from lerobot_emma.model.configuration import OpenVLAConfig
 from lerobot_emma.model.generation import generate_action_ids, greedy_generate
 from lerobot_emma.model.modeling import IGNORE_INDEX, OpenVLAModel
 from lerobot_emma.model_card import build_model_card
@@ -138,7 +138,7 @@ def build_backbone(config: EmmaConfig) -> OpenVLAModel:
     if config.backbone == TINY_BACKBONE:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(TINY_SEED)
-            return OpenVLAModel.from_config(tiny_config(num_hidden_layers=config.tiny_layers), dtype=dtype)
+            return OpenVLAModel.from_config(backbone_config(config.backbone, config.tiny_layers), dtype=dtype)
     return OpenVLAModel.from_pretrained(config.backbone, dtype=dtype)
 
 
@@ -276,7 +276,7 @@ class EmmaPolicy(PreTrainedPolicy):
         if BACKBONE_KEY in metadata:
             architecture = OpenVLAConfig.from_dict(json.loads(metadata[BACKBONE_KEY]))
         else:
-            architecture = backbone_config(self.config.backbone)
+            architecture = backbone_config(self.config.backbone, self.config.tiny_layers)
         dtype = getattr(torch, self.config.dtype)
         model = OpenVLAModel.from_config(architecture, device="meta", dtype=dtype)
         weights = {

@@ -119,14 +119,15 @@ def ensure_torchcodec() -> str:
     if not choices:
         raise SetupError(f"no libtorchcodec_core<N>.so in {folder}: cannot tell which FFmpeg it needs")
     choice = pick_ffmpeg(choices)
-    if choice is None:  # empty or stale package lists
+    updated = choice is None  # empty or stale package lists: refresh them once
+    if updated:
         run(as_root(["apt-get", "update", "-qq"]), env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
         choice = pick_ffmpeg(choices)
     if choice is None:
         offered = ", ".join(f"FFmpeg {major}" for major in choices)
         raise SetupError(f"the apt sources offer none of the FFmpeg versions torchcodec needs ({offered})")
     major, packages = choice
-    apt_install(missing_packages(packages))
+    apt_install(missing_packages(packages), update=not updated)
     if not torchcodec_loads():
         raise SetupError(f"installed FFmpeg {major} ({' '.join(packages)}), yet torchcodec fails to load")
     return f"torchcodec: installed the FFmpeg {major} libraries ({' '.join(packages)})"

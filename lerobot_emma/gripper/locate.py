@@ -99,7 +99,7 @@ def load_detector(config: GripperLocatorConfig) -> GripperDetector:
 def no_detector_note(error: Exception) -> str:
     """Why every track stays NaN: the loader's error, its first line only (transformers adds a paragraph
     of advice on offline mode)."""
-    first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    first_line = next(iter(str(error).strip().splitlines()), "")
     return f"no detector weights available: pixels left NaN ({type(error).__name__}: {first_line})"
 
 

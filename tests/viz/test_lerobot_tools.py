@@ -65,12 +65,10 @@ def test_lerobot_default_video_decoder_reads_our_videos(video_dataset: Path):
     except (ImportError, OSError, RuntimeError):
         pytest.skip("torchcodec cannot load FFmpeg's libraries here: `make install` as root installs them")
     key = "observation.images.image_0"
-    frames = {
-        backend: torch.stack(
-            [LeRobotDataset(REPO_ID, root=video_dataset, video_backend=backend)[i][key] for i in (0, 7, 13)]
-        )
-        for backend in ("torchcodec", "pyav")
-    }
+    frames = {}
+    for backend in ("torchcodec", "pyav"):
+        dataset = LeRobotDataset(REPO_ID, root=video_dataset, video_backend=backend)
+        frames[backend] = torch.stack([dataset[i][key] for i in (0, 7, 13)])
     assert frames["torchcodec"].shape == frames["pyav"].shape
     difference = (frames["torchcodec"] - frames["pyav"]).abs().max()
     assert difference < 2 / 255  # the same decoded pixels, up to rounding
