@@ -28,7 +28,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 # The optional extras that tests cover (their tests skip, saying why, without them); CI installs them.
-TEST_EXTRAS := gemini,viz
+TEST_EXTRAS := gemini,viz,scale
 install-test-extras: install
 	$(PY) -m pip install --quiet -e ".[dev,$(TEST_EXTRAS)]"
 

@@ -1,11 +1,12 @@
 """Benchmark: the whole dataset builder vs LeRobot's writer alone on the same frames.
 
-    python scripts/bench_build.py [--copies 4] [--size 256] [--no-record]
+    python scripts/bench_build.py [--copies 4] [--size 256] [--tasks 4] [--no-record]
 
 Input: the real BridgeV2 sample with its JPEGs re-encoded at Bridge's real 256 x 256 and the shard repeated
 `--copies` times. "Writer alone" gets the already decoded, labelled frames and only runs LeRobotDataset
-create / add_frame / save_episode / finalize with the same (default) video settings. Rewrites the
-`bench_build` section of docs/benchmarks.md.
+create / add_frame / save_episode / finalize with the same (default) video settings. Then the same build as
+a datatrove pipeline (`--executor=local`: `--tasks` shard tasks, then the merge) with 1 and with 2 local
+workers. Rewrites the `bench_build` section of docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import argparse
 import datetime as dt
 import io
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -89,10 +91,21 @@ def write_only(episodes: list[list[dict]], root: Path) -> float:
     return time.perf_counter() - start
 
 
+def pipeline_seconds(data_dir: Path, root: Path, tasks: int, workers: int) -> float:
+    """Wall time of `emma-build-dataset --executor=local` (the `scale` extra) with `workers` processes."""
+    from lerobot_emma.convert.scale import run_pipeline
+
+    start = time.perf_counter()
+    cfg = BuildConfig(data_dir=data_dir, root=root, executor="local", num_shards=tasks, workers=workers)
+    run_pipeline(cfg)
+    return time.perf_counter() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--copies", type=int, default=4, help="times the 25-episode sample is repeated")
     parser.add_argument("--size", type=int, default=256, help="image size of the benchmark input")
+    parser.add_argument("--tasks", type=int, default=4, help="shard tasks of the datatrove pipeline runs")
     parser.add_argument("--no-record", action="store_true", help="do not rewrite docs/benchmarks.md")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_build_"))
@@ -104,6 +117,7 @@ def main() -> None:
         start = time.perf_counter()
         build(BuildConfig(data_dir=work / "rlds", root=work / "ours", episodes_per_part=num_episodes))
         whole = time.perf_counter() - start
+        workers = {n: pipeline_seconds(work / "rlds", work / f"pipeline{n}", args.tasks, n) for n in (1, 2)}
     finally:
         shutil.rmtree(work, ignore_errors=True)
     overhead = ours_read / writer
@@ -123,11 +137,17 @@ def main() -> None:
                 ("LeRobot writer alone (create, add_frame, save_episode, finalize)", writer),
                 ("ours: read TFRecord + decode JPEG + label + frame dicts", ours_read),
                 ("ours: whole `build` (read, label, write parts, merge, finish, card)", whole),
+                *(
+                    (f"ours: `--executor=local --num_shards={args.tasks} --workers={n}` (shards, merge)", sec)
+                    for n, sec in workers.items()
+                ),
             )
         ],
         "",
         f"Read + label overhead = {overhead:.0%} of the writer's cost (goal <= {GOAL:.0%}: "
         f"{'met' if overhead <= GOAL else 'NOT met'}); whole builder / writer alone = {whole / writer:.2f}x.",
+        f"datatrove pipeline, 2 workers vs 1: {workers[1] / workers[2]:.2f}x as fast "
+        f"({os.cpu_count()} cores).",
     ]
     publish("\n".join(lines), "bench_build", record=not args.no_record)
 

@@ -8,9 +8,10 @@
 
 Stages, each a real command run as a user would, each skipped when its output exists (rerunning resumes):
 1. `emma-record-expert`: `--demos-per-layout` scripted-expert demos of each training layout, the
-   expert's waits dropped (`--drop_noops`) and, on the repeats, DART noise on the executed moves
-   (`--action_noise`). Frames are written as PNG, not video: training then sees exactly the pixels the
-   live env renders, where video compression would shift every pixel a little (and decoding costs time).
+   expert's waits dropped (`--drop_noops`) and, on the repeats, perturbed starts (`--start_offset`,
+   `--start_yaw`) and DART noise on the executed moves (`--action_noise`). Frames are written as PNG,
+   not video: training then sees exactly the pixels the live env renders, where video compression would
+   shift every pixel a little (and decoding costs time).
 2. Two reference rows: the scripted expert, and the expert whose actions pass through the real
    processors' q01/q99 normalisation and the 256-bin action tokens (what a perfect policy could do).
 3. `lerobot-train` per variant (same data, seed, steps and schedule): `emma_x`, `openvla` (actions only,
@@ -139,6 +140,8 @@ class Study:
                 f"--seeds=[{','.join(map(str, seeds))}]",
                 "--drop_noops=true",
                 f"--action_noise={self.args.action_noise}",
+                f"--start_offset={self.args.start_offset}",
+                f"--start_yaw={self.args.start_yaw}",
                 f"--dataset.root={self.demos}",
                 f"--dataset.repo_id={REPO_ID}",
                 "--dataset.use_videos=false",
@@ -405,7 +408,9 @@ def main() -> int:
     add("--task", default="put_carrot_on_plate", help="simpler_bridge task")
     add("--train-layouts", default="0-23", help="layouts demonstrated and trained on, e.g. 0-17")
     add("--eval-layouts", default="", help="held-out layouts also evaluated, e.g. 18-23")
-    add("--demos-per-layout", type=int, default=1, help="the first clean, the repeats with --action-noise")
+    add("--demos-per-layout", type=int, default=1, help="the first clean, the repeats perturbed (below)")
+    add("--start-offset", type=float, default=0.0, help="the repeats start up to this far (m) off home")
+    add("--start-yaw", type=float, default=0.0, help="... and turned by up to this (rad)")
     add("--action-noise", type=float, default=0.0, help="DART noise std (m) on the repeats' moves")
     add("--ablations", action="store_true", help="also train the paper's three Emma-X ablations")
     add("--variants", default="", help="comma-separated subset of the variants to run (default: all)")
@@ -489,7 +494,8 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"- command: `python scripts/sim_study.py {' '.join(sys.argv[1:])}`",
         f"- task `{args.task}`; layouts: {sets}; {args.demos_per_layout} demos per training layout "
         "(no-op frames dropped, the rest replayed without the waits; DART noise std "
-        f"{args.action_noise} m on the repeats), PNG frames; actions scaled by {args.action_normalization}",
+        f"{args.action_noise} m on the repeats; the repeats start up to {args.start_offset} m and "
+        f"{args.start_yaw} rad off the home pose), PNG frames; actions scaled by {args.action_normalization}",
         f"- training: `lerobot-train`, backbone `{args.backbone}`{layers} ({args.dtype}, lora_rank "
         f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
         "after "

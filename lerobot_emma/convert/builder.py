@@ -47,6 +47,27 @@ from lerobot_emma.progress import progress
 
 REPORT = "emma_build_report.json"
 MANIFEST = "emma_part.json"
+EXECUTORS = ("local", "slurm")
+
+
+@dataclass
+class SlurmConfig:
+    """sbatch settings of `--executor=slurm` (each shard task, and the merge and push jobs after it)."""
+
+    # Partition the jobs run on (required: clusters name theirs differently).
+    partition: str | None = None
+    # CPUs and memory per task: a shard task runs the gripper detector and the annotator's threads.
+    cpus_per_task: int = 4
+    mem_per_cpu_gb: int = 4
+    # Wall-clock limit per job (sbatch's --time).
+    time: str = "12:00:00"
+    qos: str = "normal"
+    job_name: str = "emma_build"
+    # Shell line that activates the Python environment in a job; None = the environment this command
+    # runs in (`source <venv>/bin/activate`).
+    env_command: str | None = None
+    # More sbatch directives, e.g. '--slurm.sbatch_args={"account": "robotics", "constraint": "cpu"}'.
+    sbatch_args: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -87,6 +108,17 @@ class BuildConfig:
     # Sharding: this job writes the episodes whose ordinal modulo num_shards equals shard_index.
     num_shards: int = 1
     shard_index: int = 0
+    # Orchestration (`lerobot_emma.convert.scale`, needs the `scale` extra): `local` or `slurm` runs the
+    # num_shards shard builds as datatrove tasks, then merges them into `root`, then pushes (with
+    # --push_to_hub), each step depending on the one before. Rerunning the same command redoes only the
+    # unfinished tasks, and a task resumes its own shard's parts. None = this process builds one shard.
+    executor: str | None = None
+    # Shard tasks running at once (local: processes; slurm: array jobs at once, -1 = no limit). The
+    # annotator's concurrency and requests_per_minute are shared among them.
+    workers: int = 1
+    # datatrove's logs and completion markers; None = `<root>.datatrove`.
+    logging_dir: Path | None = None
+    slurm: SlurmConfig = field(default_factory=SlurmConfig)
     # Episodes per part (the unit of atomic writes and of work lost when killed).
     episodes_per_part: int = 100
     # Convert only the first N episodes of this shard (None = all).
@@ -111,6 +143,14 @@ class BuildConfig:
             raise ValueError("cameras must name at least one camera, e.g. ['image_0']")
         if self.resume and self.overwrite:
             raise ValueError("choose one of resume and overwrite")
+        if self.executor is not None and self.executor not in EXECUTORS:
+            raise ValueError(f"executor must be one of {EXECUTORS} or None, got {self.executor!r}")
+        if self.executor and self.shard_index:
+            raise ValueError("with --executor every shard is a task: leave shard_index at 0")
+        if self.workers < 1 and not (self.workers == -1 and self.executor == "slurm"):
+            raise ValueError(f"workers must be >= 1 (-1: no limit, slurm only), got {self.workers}")
+        if self.executor == "slurm" and not self.slurm.partition:
+            raise ValueError("--executor=slurm needs --slurm.partition=<your cluster's partition>")
 
     @property
     def dataset_root(self) -> Path:

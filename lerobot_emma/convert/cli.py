@@ -4,6 +4,8 @@ emma-build-dataset --data_dir=<RLDS folder> --root=outputs/datasets/bridge_emma
 emma-build-dataset ... --num-shards=4 --shard-index=0     # one of four independent jobs
 emma-build-dataset ... --resume=true                      # after an interruption
 emma-merge-datasets --inputs='[<root>/shard-00000-of-00004, ...]' --output=<merged>
+emma-build-dataset ... --executor=local --num_shards=8 --workers=2   # shards, merge (and push) in one go
+emma-build-dataset ... --executor=slurm --num_shards=256 --slurm.partition=cpu   # the same as Slurm jobs
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ def main(args: list[str] | None = None) -> int:
     """Exit status 1 when nothing could be converted, 2 when --data_dir is not a dataset folder."""
     setup_console()
     cfg = parse_config(BuildConfig, args, prog="emma-build-dataset")
+    if cfg.executor:
+        return run_executor(cfg)
     try:
         summary = build(cfg)
     except (FileNotFoundError, NotADirectoryError) as error:  # a wrong --data_dir or --root
@@ -61,6 +65,47 @@ def main(args: list[str] | None = None) -> int:
     if summary.converted:
         print_episodes(summary.root, cfg.repo_id, show=10)
     return 0 if summary.converted else 1
+
+
+def run_executor(cfg: BuildConfig) -> int:
+    """`--executor=local|slurm` (`lerobot_emma.convert.scale`): 0 once run (local) or submitted (slurm)."""
+    try:
+        from lerobot_emma.convert import scale
+    except ModuleNotFoundError as error:
+        print(
+            f"emma-build-dataset: --executor needs datatrove ({error}): "
+            "pip install -e '.[scale]' (or make install-test-extras)",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        made = scale.run_pipeline(cfg)
+    except FileExistsError as error:
+        print(f"emma-build-dataset: {error}", file=sys.stderr)
+        return 2
+    except Exception as error:  # a task failed: its own log says why; the others' work is kept
+        logs = scale.logging_root(cfg)
+        print(
+            f"emma-build-dataset: {error}\n  task logs: {logs}/*/logs; rerun the same command to redo "
+            "only the unfinished tasks",
+            file=sys.stderr,
+        )
+        return 1
+    if cfg.executor == "slurm":
+        for step, executor in made.items():
+            print(f"{step}: Slurm job {executor.job_id}, logs in {executor.logging_dir.path}")
+        print("rerun the same command to resubmit only the tasks that did not finish")
+        return 0
+    summary = BuildSummary(cfg.root, *_report_counts(cfg.root))
+    print_summary(summary)
+    if summary.converted:
+        print_episodes(summary.root, cfg.repo_id, show=10)
+    return 0 if summary.converted else 1
+
+
+def _report_counts(root: Path) -> tuple[int, list[dict]]:
+    report = read_report(root)
+    return report["converted"], report["skipped_episodes"]
 
 
 @dataclass

@@ -17,7 +17,7 @@ import dataclasses
 import functools
 import math
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -27,7 +27,7 @@ import numpy as np
 from lerobot_emma.cli import parse_config, setup_console
 from lerobot_emma.convert import BuildConfig, BuildSummary, build
 from lerobot_emma.convert.episodes import SkipEpisode
-from lerobot_emma.envs.expert import BridgeExpert, expert_config
+from lerobot_emma.envs.expert import OPEN, BridgeExpert, ExpertConfig, expert_config
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv, SimSetupError, check_sim_setup
 from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, SimplerBridgeEnvConfig
 from lerobot_emma.episode import Episode, EpisodeCandidate, EpisodeSource
@@ -108,11 +108,38 @@ def is_noop(action: np.ndarray, previous_gripper: float | None) -> bool:
     return arm_still and previous_gripper is not None and float(action[6]) == previous_gripper
 
 
+def perturbed_start(
+    rng: np.random.Generator, offset: float, yaw: float, settle_steps: int = 3
+) -> list[np.ndarray]:
+    """Bridge actions that move the arm from its home pose to a random start and let it settle: x and y
+    uniform in +-`offset` (metres), z in +-`offset` / 2, yaw in +-`yaw` (radians), in steps within the
+    expert's own limits, gripper open. Demos that start there show the way to every layout's object from
+    many poses, so the arm's pose in the image stops identifying the layout (the study's diagnosis)."""
+    limits = ExpertConfig()
+    move = rng.uniform(-1.0, 1.0, 4) * np.array([offset, offset, offset / 2, yaw])
+    steps = max(
+        1,
+        math.ceil(np.linalg.norm(move[:3]) / limits.max_step),
+        math.ceil(abs(move[3]) / limits.max_yaw_step),
+    )
+    step = np.array([*move[:3] / steps, 0.0, 0.0, move[3] / steps, OPEN], dtype=np.float32)
+    still = np.array([0.0] * 6 + [OPEN], dtype=np.float32)
+    return [step] * steps + [still] * settle_steps
+
+
 def rollout(
-    env: SimplerBridgeEnv, actor: Actor, seed: int, max_steps: int, drop_noops: bool = False
+    env: SimplerBridgeEnv,
+    actor: Actor,
+    seed: int,
+    max_steps: int,
+    drop_noops: bool = False,
+    prelude: Sequence[np.ndarray] = (),
 ) -> Rollout:
     """Run one seeded episode until the env ends it, the actor is done (`actor.done`) or `max_steps`;
     success is the task's own check after the last executed action.
+
+    `prelude`: actions executed after the reset and before the actor starts, not recorded (a start away
+    from the home pose, `perturbed_start`); they count toward `max_steps`.
 
     `drop_noops`: the no-op actions (`is_noop`) are dropped, as OpenVLA's LIBERO fine-tuning did (a policy
     cloned from demonstrations full of pauses learns to stand still), and the kept actions are replayed
@@ -123,11 +150,11 @@ def rollout(
     """
     if not env.include_gripper_pixel:
         raise ValueError("recording needs the gripper track: build the env with include_gripper_pixel=True")
-    observation, info = env.reset(seed=seed)
+    observation, info = _start(env, seed, prelude)
     actor.reset(observation, env)
     steps: list[Step] = []
     previous_gripper = None
-    for _ in range(max_steps):
+    for _ in range(max_steps - len(prelude)):
         action = np.asarray(actor.act(observation, env), dtype=np.float32)
         if getattr(actor, "done", False):  # nothing left to do: the episode ends before this no-op
             break
@@ -141,7 +168,7 @@ def rollout(
             break
     success = bool(info["is_success"])
     if drop_noops:
-        observations, success = replay(env, seed, [step.executed for step in steps])
+        observations, success = replay(env, seed, [step.executed for step in steps], prelude)
         steps = [
             dataclasses.replace(step, observation=seen)
             for step, seen in zip(steps, observations, strict=True)
@@ -149,10 +176,12 @@ def rollout(
     return Rollout(_episode(env, seed, steps), success)
 
 
-def replay(env: SimplerBridgeEnv, seed: int, actions: list[np.ndarray]) -> tuple[list[dict], bool]:
-    """Execute `actions` from `reset(seed)`: the observation before each, and the task's success after
-    the last."""
-    observation, info = env.reset(seed=seed)
+def replay(
+    env: SimplerBridgeEnv, seed: int, actions: list[np.ndarray], prelude: Sequence[np.ndarray] = ()
+) -> tuple[list[dict], bool]:
+    """Execute `actions` from `reset(seed)` and the `prelude`: the observation before each, and the
+    task's success after the last."""
+    observation, info = _start(env, seed, prelude)
     observations = []
     for action in actions:
         observations.append(observation)
@@ -160,6 +189,14 @@ def replay(env: SimplerBridgeEnv, seed: int, actions: list[np.ndarray]) -> tuple
         if terminated or truncated:
             break
     return observations, bool(info["is_success"])
+
+
+def _start(env: SimplerBridgeEnv, seed: int, prelude: Sequence[np.ndarray]) -> tuple[dict, dict]:
+    """Reset with `seed`, then execute the `prelude`: the observation and info where the actor starts."""
+    observation, info = env.reset(seed=seed)
+    for action in prelude:
+        observation, _, _, _, info = env.step(action)
+    return observation, info
 
 
 def _episode(env: SimplerBridgeEnv, seed: int, steps: list[Step]) -> Episode:
@@ -203,6 +240,13 @@ class RecordConfig:
     # translation of a layout's repeats (seeds >= the layout count; the first pass over the layouts stays
     # clean), the recorded label being the expert's clean action. 0 = off.
     action_noise: float = 0.0
+    # Perturbed starts on a layout's repeats (seeds >= the layout count): before recording, the arm moves
+    # from its home pose by a random offset, x and y uniform in +-start_offset (metres), z in
+    # +-start_offset / 2, yaw in +-start_yaw (radians), and settles (`recorder.perturbed_start`). The demo
+    # then shows the way to the object from there, so a policy must read the object, not its own arm,
+    # to tell the layouts apart. 0 = off.
+    start_offset: float = 0.0
+    start_yaw: float = 0.0
     # Also write episodes the expert failed (default: skip them, reported as `unsuccessful rollout`).
     keep_failures: bool = False
     # Most steps per episode; None = the task's own limit (60, eggplant 120). The expert needs ~35.
@@ -225,8 +269,9 @@ class RecordConfig:
             raise ValueError("tasks must name at least one task")
         if any(seed < 0 for seed in self.seeds) or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and >= 0, got {self.seeds}")
-        if self.action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        for name in ("action_noise", "start_offset", "start_yaw"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     @property
     def seed_list(self) -> list[int]:
@@ -265,6 +310,8 @@ class ExpertRecording:
             "keep_failures": self.cfg.keep_failures,
             "drop_noops": self.cfg.drop_noops,
             "action_noise": self.cfg.action_noise,
+            "start_offset": self.cfg.start_offset,
+            "start_yaw": self.cfg.start_yaw,
         }
         return EpisodeSource(candidates=self._candidates, settings=settings)
 
@@ -285,9 +332,15 @@ class ExpertRecording:
             self.close()  # candidates come task by task: the previous task's env is done
             self.envs[index] = SimplerBridgeEnv(**env_cfg.env_kwargs)
         env = self.envs[index]
-        noise = self.cfg.action_noise if seed >= env.layout_count else 0.0
-        actor = ExpertActor(noise_std=noise, noise_seed=seed)
-        result = rollout(env, actor, seed, env_cfg.episode_length, drop_noops=self.cfg.drop_noops)
+        repeat = seed >= env.layout_count
+        actor = ExpertActor(noise_std=self.cfg.action_noise if repeat else 0.0, noise_seed=seed)
+        prelude = []
+        if repeat and (self.cfg.start_offset or self.cfg.start_yaw):
+            rng = np.random.default_rng([seed, 1])  # its own stream: the action noise's stays as it was
+            prelude = perturbed_start(rng, self.cfg.start_offset, self.cfg.start_yaw)
+        result = rollout(
+            env, actor, seed, env_cfg.episode_length, drop_noops=self.cfg.drop_noops, prelude=prelude
+        )
         if not result.success and not self.cfg.keep_failures:
             raise SkipEpisode(
                 "unsuccessful rollout", f"{env_cfg.env_id} seed {seed}: the expert did not succeed"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_emma.envs.expert import PHASES
-from lerobot_emma.envs.recorder import ExpertActor, is_noop, replay, rollout
+from lerobot_emma.envs.recorder import ExpertActor, is_noop, perturbed_start, replay, rollout
 
 
 def test_expert_solves_a_carrot_layout(carrot_env):
@@ -53,3 +53,22 @@ def test_dropping_noops_records_the_frames_a_policy_acting_like_the_demo_sees(ca
 def _noops(actions: np.ndarray) -> list[bool]:
     previous = [None, *actions[:-1, 6]]
     return [is_noop(action, gripper) for action, gripper in zip(actions, previous, strict=True)]
+
+
+def test_a_perturbed_start_is_replayed_unrecorded_and_the_expert_still_succeeds(carrot_env):
+    """The prelude moves the arm off home before recording: the first recorded state is there (not at
+    home), the recording replays from the same prelude, and the expert solves the layout from it."""
+    home = carrot_env.reset(seed=2)[0]["agent_pos"]
+    prelude = perturbed_start(np.random.default_rng(0), offset=0.05, yaw=0.4)
+    moves = np.stack(prelude)
+    assert np.all(np.linalg.norm(moves[:, :3], axis=1) <= 0.04) and np.all(np.abs(moves[:, 5]) <= 0.25)
+    assert np.all(moves[:, 6] == 1.0) and not np.any(moves[-1, :6])  # gripper open, then settling
+    result = rollout(carrot_env, ExpertActor(), seed=2, max_steps=60, drop_noops=True, prelude=prelude)
+    assert result.success
+    states = result.episode.states
+    offset = states[0, :3] - home[:3]
+    np.testing.assert_allclose(offset, moves[:, :3].sum(axis=0), atol=0.005)  # where the prelude went
+    assert np.linalg.norm(offset) > 0.01
+    observations, success = replay(carrot_env, 2, list(result.episode.actions), prelude)
+    assert success
+    np.testing.assert_array_equal(np.stack([o["agent_pos"] for o in observations]), states)

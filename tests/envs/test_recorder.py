@@ -110,6 +110,6 @@ def test_record_config_takes_explicit_seeds_and_checks_them():
 
     assert RecordConfig(episodes_per_task=3, start_seed=5).seed_list == [5, 6, 7]
     assert RecordConfig(seeds=[0, 24, 48]).seed_list == [0, 24, 48]
-    for bad in ({"seeds": [1, 1]}, {"seeds": [-1]}, {"action_noise": -0.1}):
+    for bad in ({"seeds": [1, 1]}, {"seeds": [-1]}, {"action_noise": -0.1}, {"start_yaw": -0.1}):
         with pytest.raises(ValueError):
             RecordConfig(**bad)
