@@ -151,7 +151,7 @@ def executors(cfg: BuildConfig) -> dict[str, LocalPipelineExecutor | SlurmPipeli
             "pipeline": [pipelines[step]],
             "tasks": tasks,
             "logging_dir": str(step_logging_dir(cfg, step)),
-            "depends": made[STEPS[STEPS.index(step) - 1]] if made else None,
+            "depends": made[list(made)[-1]] if made else None,  # the step before
         }
         if cfg.executor == "local":
             made[step] = LocalPipelineExecutor(**common, workers=min(cfg.workers, tasks))
