@@ -11,9 +11,12 @@ Stages, each a real command run as a user would, each skipped when its output ex
    expert's waits dropped (`--drop_noops`) and, on the repeats, perturbed starts (`--start_offset`,
    `--start_yaw`) and DART noise on the executed moves (`--action_noise`). Frames are written as PNG,
    not video: training then sees exactly the pixels the live env renders, where video compression would
-   shift every pixel a little (and decoding costs time).
+   shift every pixel a little (and decoding costs time). With `--replay-actions grid` (the default) the
+   same demos are recorded again with their frames replayed as a policy on the action-token grid sends
+   the actions (bin centres), so a policy that predicts every action exactly reproduces its demos.
 2. Two reference rows: the scripted expert, and the expert whose actions pass through the real
-   processors' q01/q99 normalisation and the 256-bin action tokens (what a perfect policy could do).
+   processors' action scaling (`--action-normalization`) and the 256-bin action tokens (what a perfect
+   policy could do).
 3. `lerobot-train` per variant (same data, seed, steps and schedule): `emma_x`, `openvla` (actions only,
    the baseline) and, with `--ablations`, `emma_x` without the motion plan / the look-ahead gripper / the
    grounded reasoning.
@@ -38,6 +41,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -127,28 +131,53 @@ class Study:
     # ------------------------------------------------------------------------------- 1. demos
 
     def record(self) -> None:
+        """The demos. With `--replay-actions grid` (the default) in two passes: `emma-record-expert` as a
+        user runs it (into `demos_expert`), then the same recording again, in this process, whose frames
+        are those of the kept actions replayed as the policy would send them (`PolicyGrid` of the first
+        pass: its labels, hence its action statistics, hence its grid). A policy that predicts every
+        demonstrated action exactly then reproduces the demonstration exactly, closed loop."""
         if (self.demos / "meta" / "info.json").exists():
             print(f"[demos] {self.demos} exists: kept")
             return
+        on_grid = self.args.replay_actions == "grid"
+        first = self.out / "demos_expert" if on_grid else self.demos
+        if not (first / "meta" / "info.json").exists():
+            print(f"[demos] recording {len(self.seeds)} expert demos -> {first}")
+            self.run(
+                [self.bin("emma-record-expert"), *self.record_flags(first)], self.out / "logs" / "record.log"
+            )
+        if not on_grid:
+            return
+        from lerobot_emma.cli import parse_config, setup_console
+        from lerobot_emma.envs.recorder import RecordConfig, record_expert
+
+        setup_console()  # the builder's own progress bar, without the libraries' per-episode ones
+        grid = PolicyGrid.from_dataset(first, self.args.n_action_bins, self.args.action_normalization)
+        print(f"[demos] the same demos, their frames replayed as {grid} -> {self.demos}")
+        cfg = parse_config(RecordConfig, self.record_flags(self.demos), prog="sim_study")
+        summary = record_expert(cfg, replay_action=grid)
+        same_grid(first, self.demos, summary.skipped)
+
+    @property
+    def seeds(self) -> list[int]:
+        """Layout l's k-th demo has seed l + 24 k (lerobot-eval's seed l picks layout l % 24)."""
         train = layouts(self.args.train_layouts)
-        seeds = [layout + 24 * k for k in range(self.args.demos_per_layout) for layout in train]
-        print(f"[demos] recording {len(seeds)} expert demos of {len(train)} layouts -> {self.demos}")
-        self.run(
-            [
-                self.bin("emma-record-expert"),
-                f"--tasks=[{self.args.task}]",
-                f"--seeds=[{','.join(map(str, seeds))}]",
-                "--drop_noops=true",
-                f"--action_noise={self.args.action_noise}",
-                f"--start_offset={self.args.start_offset}",
-                f"--start_yaw={self.args.start_yaw}",
-                f"--dataset.root={self.demos}",
-                f"--dataset.repo_id={REPO_ID}",
-                "--dataset.use_videos=false",
-                "--dataset.resume=true",
-            ],
-            self.out / "logs" / "record.log",
-        )
+        return [layout + 24 * k for k in range(self.args.demos_per_layout) for layout in train]
+
+    def record_flags(self, root: Path) -> list[str]:
+        """`emma-record-expert`'s flags for the study's demos written to `root`."""
+        return [
+            f"--tasks=[{self.args.task}]",
+            f"--seeds=[{','.join(map(str, self.seeds))}]",
+            "--drop_noops=true",
+            f"--action_noise={self.args.action_noise}",
+            f"--start_offset={self.args.start_offset}",
+            f"--start_yaw={self.args.start_yaw}",
+            f"--dataset.root={root}",
+            f"--dataset.repo_id={REPO_ID}",
+            "--dataset.use_videos=false",
+            "--dataset.resume=true",
+        ]
 
     # ---------------------------------------------------------------------------- 3. training
 
@@ -322,8 +351,8 @@ class Study:
 
         env_cfg = SimplerBridgeEnvConfig(task=self.args.task, episode_length=self.args.episode_length or None)
         env = SimplerBridgeEnv(**env_cfg.env_kwargs)
-        quantised = QuantisedExpert.from_dataset(
-            self.demos, self.args.n_action_bins, self.args.action_normalization
+        quantised = QuantisedExpert(
+            PolicyGrid.from_dataset(self.demos, self.args.n_action_bins, self.args.action_normalization)
         )
         tokens = f"expert, {self.args.action_normalization} + {self.args.n_action_bins}-bin tokens"
         result: dict[str, dict[int, bool]] = {"expert": {}, tokens: {}}
@@ -339,18 +368,19 @@ class Study:
         return result
 
 
-class QuantisedExpert(ExpertActor):
-    """The scripted expert whose every action goes the way a policy's does: the real preprocessor's action
-    steps (raw gripper aside, normalisation, clip), action-token bins and back to their centres, the real
-    postprocessor's (unnormalisation, gripper as predicted). The expert keeps aiming from its own
-    commands, as a policy that predicts the demonstrated action for what it sees would."""
+@dataclass(frozen=True)
+class PolicyGrid:
+    """What the env gets when a policy predicts an action exactly: the real preprocessor's action steps
+    (raw gripper aside, normalisation with a dataset's statistics, clip), the action-token bins and back to
+    their centres, the real postprocessor's (unnormalisation, gripper as predicted)."""
 
-    def __init__(self, to_model: list, to_env: list, action_tokenizer) -> None:
-        super().__init__()
-        self.to_model, self.to_env, self.action_tokenizer = to_model, to_env, action_tokenizer
+    to_model: list
+    to_env: list
+    action_tokenizer: Any
+    name: str
 
     @classmethod
-    def from_dataset(cls, root: Path, n_bins: int, action_mode: str) -> QuantisedExpert:
+    def from_dataset(cls, root: Path, n_bins: int, action_mode: str) -> PolicyGrid:
         from lerobot.configs import NormalizationMode
         from lerobot.datasets import LeRobotDataset
         from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
@@ -377,13 +407,43 @@ class QuantisedExpert(ExpertActor):
             [step for step in pre.steps if isinstance(step, model_side)],
             [step for step in post.steps if isinstance(step, env_side)],
             ActionTokenizer(vocab_size=32000, n_bins=n_bins),
+            f"{action_mode} + {n_bins}-bin action tokens of {root.name}",
         )
 
-    def executed(self, action: np.ndarray) -> np.ndarray:
-        """What the env gets when a policy predicts exactly the expert's action."""
+    def __call__(self, action: np.ndarray) -> np.ndarray:
         normalised = _through(self.to_model, torch.as_tensor(action, dtype=torch.float32)[None])
         centres = self.action_tokenizer.decode(self.action_tokenizer.encode(normalised))
         return _through(self.to_env, centres)[0].numpy().astype(np.float32)
+
+    def __str__(self) -> str:
+        return self.name
+
+
+class QuantisedExpert(ExpertActor):
+    """The scripted expert whose every action goes the way a policy's does (`PolicyGrid`). The expert
+    keeps aiming from its own commands, as a policy that predicts the demonstrated action for what it sees
+    would."""
+
+    def __init__(self, grid: PolicyGrid) -> None:
+        super().__init__()
+        self.grid = grid
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        return self.grid(action)
+
+
+def same_grid(first: Path, second: Path, skipped: list) -> None:
+    """Stop unless the two recordings' action statistics (hence the policy's grid) are the same: a
+    replay on the grid that failed drops its episode, and with it maybe an extreme action."""
+    from lerobot.datasets import LeRobotDataset
+
+    a, b = (LeRobotDataset(REPO_ID, root=root).meta.stats["action"] for root in (first, second))
+    if not all(np.array_equal(a[key], b[key]) for key in ("min", "max", "q01", "q99")):
+        raise SystemExit(
+            f"sim_study: the demos replayed on the action grid ({second}) have other action statistics "
+            f"than the recording that defines the grid ({first}); skipped on the grid: {skipped}. "
+            "Use --replay-actions recorded, or other seeds."
+        )
 
 
 def _through(steps: list, action: torch.Tensor) -> torch.Tensor:
@@ -412,6 +472,13 @@ def main() -> int:
     add("--start-offset", type=float, default=0.0, help="the repeats start up to this far (m) off home")
     add("--start-yaw", type=float, default=0.0, help="... and turned by up to this (rad)")
     add("--action-noise", type=float, default=0.0, help="DART noise std (m) on the repeats' moves")
+    add(
+        "--replay-actions",
+        default="grid",
+        choices=["grid", "recorded"],
+        help="the demos' frames: the kept actions replayed as a policy on the action-token grid sends "
+        "them (so exact predictions reproduce a demo closed loop), or as recorded",
+    )
     add("--ablations", action="store_true", help="also train the paper's three Emma-X ablations")
     add("--variants", default="", help="comma-separated subset of the variants to run (default: all)")
     add("--steps", type=int, default=5000, help="lerobot-train steps per variant")

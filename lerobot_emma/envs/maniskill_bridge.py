@@ -8,11 +8,18 @@ Layouts: each task has a fixed list of object placements (`episode_id` modulo 24
 seeded `reset(seed=s)` uses layout `s`, as SimplerEnv's ManiSkill3 evaluation does (episode_id = seed),
 so `lerobot-eval`'s consecutive seeds walk through the layouts; an unseeded reset (gymnasium's autoreset)
 takes the next layout; `options={"episode_id": k}` picks one explicitly.
+
+Every reset after the first rebuilds the ManiSkill scene (`reconfigure`), so an episode is the same
+whatever ran before it in this env. ManiSkill's plain reset keeps physics state across episodes: after
+an expert episode of layout 17, the first step of layout 18 moved the gripper 5 mm and 0.15 rad
+otherwise than from a fresh env, and its episode differed; rebuilt, every state, gripper pixel and image
+of it is the fresh env's (about 1 s per reset here).
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -27,6 +34,7 @@ from lerobot_emma.images import squash
 
 CAMERA = "3rd_view_camera"  # the Bridge twins' over-the-shoulder camera (Bridge's image_0)
 TCP_LINK = "ee_gripper_link"  # between the fingertips; the controller's end-effector link
+SCENE_BUILD_NOTICES = ("No initial pose set for", "Mimic targets dictionary is missing")
 REQUIRED_ASSETS = ("robots/widowx/wx250s.urdf", "tasks/bridge_v2_real2sim_dataset/custom")
 SETUP_HINT = "run `make sim-setup` then `source .sim/env.sh`"
 
@@ -92,6 +100,13 @@ def _numpy(value: Any) -> np.ndarray:
     return value[0].cpu().numpy() if hasattr(value, "cpu") else np.asarray(value)[0]
 
 
+def _not_a_scene_build_notice(record: logging.LogRecord) -> bool:
+    """Drop the warnings ManiSkill logs at every scene build (now every reset), harmless for the Bridge
+    twins: objects built without a pose (every one is placed when an episode starts) and the WidowX
+    gripper's mimic joint assumed to follow its first joint (the twins' own controller config)."""
+    return not record.getMessage().startswith(SCENE_BUILD_NOTICES)
+
+
 class SimplerBridgeEnv(gym.Env):
     """One ManiSkill3 Bridge task with Bridge observations (see `SimplerBridgeEnvConfig`)."""
 
@@ -144,6 +159,9 @@ class SimplerBridgeEnv(gym.Env):
             check_sim_setup()
             import mani_skill.envs  # noqa: F401  (registers the Bridge tasks)
             from mani_skill.envs.tasks.digital_twins.base_env import BaseDigitalTwinEnv
+            from mani_skill.utils.logging_utils import logger as maniskill_logger
+
+            maniskill_logger.addFilter(_not_a_scene_build_notice)  # once per filter: adding is idempotent
 
             # mani-skill 3.0.1 keeps two pieces of per-env state in class attributes shared by every twin
             # in the process: the objects kept out of the green screen (a list that only grows) and the
@@ -181,7 +199,10 @@ class SimplerBridgeEnv(gym.Env):
             self.episode_id = seed
         else:
             self.episode_id = 0 if self.episode_id is None else self.episode_id + 1
-        raw, _ = self._maniskill().reset(seed=seed, options={"episode_id": torch.tensor([self.episode_id])})
+        rebuild = self._env is not None  # a newly built scene has no history to forget
+        raw, _ = self._maniskill().reset(
+            seed=seed, options={"episode_id": torch.tensor([self.episode_id]), "reconfigure": rebuild}
+        )
         return self._observation(raw), {"is_success": False, "episode_id": self.episode_id}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:

@@ -17,7 +17,7 @@ import dataclasses
 import functools
 import math
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -134,6 +134,7 @@ def rollout(
     max_steps: int,
     drop_noops: bool = False,
     prelude: Sequence[np.ndarray] = (),
+    replay_action: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Rollout:
     """Run one seeded episode until the env ends it, the actor is done (`actor.done`) or `max_steps`;
     success is the task's own check after the last executed action.
@@ -147,9 +148,15 @@ def rollout(
     policy acting like the demonstration then sees exactly the recorded frames (the simulator is
     deterministic), not frames of an arm that settled during waits the policy never makes. An actor with
     `executed` (the expert with noise injection) says what is sent to the env.
+
+    `replay_action` (with `drop_noops`): what the replay sends for each kept action instead, e.g. the
+    action a policy acting on a discrete action grid sends when it predicts that action exactly. The
+    labels stay the expert's; only the frames (and the success) are the replay's.
     """
     if not env.include_gripper_pixel:
         raise ValueError("recording needs the gripper track: build the env with include_gripper_pixel=True")
+    if replay_action is not None and not drop_noops:
+        raise ValueError("replay_action changes the replay, which only drop_noops makes")
     observation, info = _start(env, seed, prelude)
     actor.reset(observation, env)
     steps: list[Step] = []
@@ -168,7 +175,8 @@ def rollout(
             break
     success = bool(info["is_success"])
     if drop_noops:
-        observations, success = replay(env, seed, [step.executed for step in steps], prelude)
+        sent = [step.executed if replay_action is None else replay_action(step.executed) for step in steps]
+        observations, success = replay(env, seed, sent, prelude)
         steps = [
             dataclasses.replace(step, observation=seen)
             for step, seen in zip(steps, observations, strict=True)
@@ -293,10 +301,15 @@ def _env_config(cfg: RecordConfig, task: str) -> SimplerBridgeEnvConfig:
 
 class ExpertRecording:
     """The expert's rollouts as an `EpisodeSource`; one env per task, built at its first episode and
-    closed when the next task starts."""
+    closed when the next task starts. `replay_action`: see `rollout` (its `str` goes on the card)."""
 
-    def __init__(self, cfg: RecordConfig) -> None:
+    def __init__(
+        self, cfg: RecordConfig, replay_action: Callable[[np.ndarray], np.ndarray] | None = None
+    ) -> None:
+        if replay_action is not None and not cfg.drop_noops:
+            raise ValueError("replay_action changes the replay of the kept actions: set drop_noops=true")
         self.cfg = cfg
+        self.replay_action = replay_action
         self.env_configs = [_env_config(cfg, task) for task in cfg.tasks]
         self.envs: dict[int, SimplerBridgeEnv] = {}
 
@@ -312,6 +325,7 @@ class ExpertRecording:
             "action_noise": self.cfg.action_noise,
             "start_offset": self.cfg.start_offset,
             "start_yaw": self.cfg.start_yaw,
+            "replayed_as": "the recorded actions" if self.replay_action is None else str(self.replay_action),
         }
         return EpisodeSource(candidates=self._candidates, settings=settings)
 
@@ -339,7 +353,13 @@ class ExpertRecording:
             rng = np.random.default_rng([seed, 1])  # its own stream: the action noise's stays as it was
             prelude = perturbed_start(rng, self.cfg.start_offset, self.cfg.start_yaw)
         result = rollout(
-            env, actor, seed, env_cfg.episode_length, drop_noops=self.cfg.drop_noops, prelude=prelude
+            env,
+            actor,
+            seed,
+            env_cfg.episode_length,
+            drop_noops=self.cfg.drop_noops,
+            prelude=prelude,
+            replay_action=self.replay_action,
         )
         if not result.success and not self.cfg.keep_failures:
             raise SkipEpisode(
@@ -364,10 +384,13 @@ def _ranges(values: list[int]) -> str:
     return ", ".join(parts)
 
 
-def record_expert(cfg: RecordConfig) -> BuildSummary:
-    """Roll the expert out over every (task, seed) and write the successful episodes as one dataset."""
+def record_expert(
+    cfg: RecordConfig, replay_action: Callable[[np.ndarray], np.ndarray] | None = None
+) -> BuildSummary:
+    """Roll the expert out over every (task, seed) and write the successful episodes as one dataset
+    (`replay_action`: see `rollout`)."""
     check_sim_setup()
-    recording = ExpertRecording(cfg)
+    recording = ExpertRecording(cfg, replay_action)
     try:
         return build(cfg.dataset, recording.source())
     finally:

@@ -1,7 +1,7 @@
 """Hierarchical trajectory labels (numpy + hdbscan): segments, look-ahead targets, motion plans, and
 ECoT's per-frame move primitives."""
 
-from lerobot_emma.labels.ecot_moves import move_primitives
+from lerobot_emma.labels.ecot import move_primitives
 from lerobot_emma.labels.gripper import binarize_gripper
 from lerobot_emma.labels.motion import MotionPlan, describe_motions, motion_vectors, parse_motion_plan
 from lerobot_emma.labels.segmentation import (

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lerobot_emma.envs.expert import PHASES
 from lerobot_emma.envs.recorder import ExpertActor, is_noop, perturbed_start, replay, rollout
@@ -72,3 +73,21 @@ def test_a_perturbed_start_is_replayed_unrecorded_and_the_expert_still_succeeds(
     observations, success = replay(carrot_env, 2, list(result.episode.actions), prelude)
     assert success
     np.testing.assert_array_equal(np.stack([o["agent_pos"] for o in observations]), states)
+
+
+def _snap(action: np.ndarray) -> np.ndarray:
+    """A 2 mm grid for every action dimension."""
+    return (np.round(action * 500) / 500).astype(np.float32)
+
+
+def test_a_replay_action_changes_the_frames_not_the_labels(carrot_env):
+    """`replay_action` (the policy's action grid in the study): the labels stay the expert's, and the
+    frames are those of the mapped actions, so an actor that sends exactly those reproduces the states."""
+    plain = rollout(carrot_env, ExpertActor(), seed=3, max_steps=60, drop_noops=True)
+    snapped = rollout(carrot_env, ExpertActor(), seed=3, max_steps=60, drop_noops=True, replay_action=_snap)
+    np.testing.assert_array_equal(snapped.episode.actions, plain.episode.actions)
+    observations, _ = replay(carrot_env, 3, [_snap(action) for action in snapped.episode.actions])
+    np.testing.assert_array_equal(np.stack([o["agent_pos"] for o in observations]), snapped.episode.states)
+    assert not np.array_equal(snapped.episode.states, plain.episode.states)
+    with pytest.raises(ValueError, match="drop_noops"):
+        rollout(carrot_env, ExpertActor(), seed=3, max_steps=60, replay_action=_snap)

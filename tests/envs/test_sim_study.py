@@ -11,6 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
+
 ABLATION = "emma_x w/o motion plan"
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "sim_study.py"
 FLAGS = [
@@ -35,6 +38,13 @@ def _study(out: Path, shared_dir: Path) -> str:
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-3000:]
     return log
+
+
+def _frames(root: Path) -> dict[str, np.ndarray]:
+    """A recorded dataset's actions and states, frame by frame."""
+    tables = [pq.read_table(path) for path in sorted((root / "data").rglob("*.parquet"))]
+    columns = ("action", "observation.state")
+    return {key: np.array([row for t in tables for row in t.column(key).to_pylist()]) for key in columns}
 
 
 def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_path: Path):
@@ -71,6 +81,9 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     assert rows["openvla", "train"]["parse_rate"] is None
     demos = json.loads((out / "demos" / "meta" / "info.json").read_text())
     assert demos["total_episodes"] == 1
+    expert, on_grid = (_frames(out / folder) for folder in ("demos_expert", "demos"))
+    np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
+    assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
     assert "| emma_x | held-out | 0/1 (0%) |" in log
 
     rerun = _study(out, shared_dir)

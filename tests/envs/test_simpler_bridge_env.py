@@ -76,6 +76,23 @@ def test_gripper_pixel_lands_on_the_closed_fingers(carrot_env):
         assert np.hypot(cols - u, rows - v).min() < 2.0, (u, v)
 
 
+def test_an_episode_is_the_same_whatever_ran_before_it(carrot_env):
+    """ManiSkill's plain reset keeps physics state: after layout 17, layout 18's expert episode moved
+    otherwise than from a fresh env. Every reset rebuilds the scene, so states and frames are equal."""
+    from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv
+    from lerobot_emma.envs.recorder import ExpertActor, rollout
+
+    rollout(carrot_env, ExpertActor(), seed=17, max_steps=60)
+    after = rollout(carrot_env, ExpertActor(), seed=18, max_steps=60).episode
+    fresh_env = SimplerBridgeEnv("put_carrot_on_plate", terminate_on_success=False)
+    try:
+        fresh = rollout(fresh_env, ExpertActor(), seed=18, max_steps=60).episode
+    finally:
+        fresh_env.close()
+    np.testing.assert_array_equal(after.states, fresh.states)
+    np.testing.assert_array_equal(after.images["image_0"], fresh.images["image_0"])
+
+
 def test_twins_of_different_scenes_live_side_by_side(carrot_env):
     """A sink-scene env built after the flat-table one changes neither its photo nor its kept objects."""
     from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv

@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_emma.labels.ecot_moves import move_phrase, move_primitives, move_signs
+from lerobot_emma.labels.ecot import (
+    gripper_tracks,
+    move_phrase,
+    move_primitives,
+    move_signs,
+    plan_per_frame,
+    visible_objects,
+)
 
 
 def _diff(**values: float) -> np.ndarray:
@@ -59,3 +66,42 @@ def test_bad_tracks_are_named():
         move_primitives(np.zeros((1, 7)))
     with pytest.raises(ValueError, match=r"\(T, 7\)"):
         move_primitives(np.zeros((5, 6)))
+
+
+def test_plan_lists_the_remaining_subtasks_in_order():
+    subtasks = ["reach the carrot", "grasp the carrot", "", "place the carrot on the plate"]
+    assert plan_per_frame(subtasks, [0, 0, 1, 2, 3]) == [
+        "reach the carrot, grasp the carrot, place the carrot on the plate",
+        "reach the carrot, grasp the carrot, place the carrot on the plate",
+        "grasp the carrot, place the carrot on the plate",
+        "place the carrot on the plate",  # an empty subtask is skipped, not written as ", ,"
+        "place the carrot on the plate",
+    ]
+    with pytest.raises(ValueError, match="segment ids"):
+        plan_per_frame(["reach"], [0, 1])
+
+
+def test_gripper_track_is_ecots_five_pixel_list_with_the_last_pair_repeated():
+    # fractions of the 256-px image; 0.5 -> 128, 0.499 -> 127.74 truncated to 127, as ECoT's astype(int)
+    px = np.array([[0.5, 0.25], [0.499, 0.3], [0.1, 0.9], [0.0, 0.999]], dtype=np.float32)
+    tracks = gripper_tracks(px)
+    assert tracks[0] == "[128, 64, 127, 76, 25, 230, 0, 255, 0, 255]"
+    assert tracks[3] == "[0, 255, 0, 255, 0, 255, 0, 255, 0, 255]"
+    assert len(tracks) == 4
+
+
+def test_a_gripper_track_through_an_unknown_or_off_image_pixel_is_ecots_empty_value():
+    centre = [0.5, 0.5]
+    unknown = np.array([centre, centre, [np.nan, np.nan], *[centre] * 5])
+    assert gripper_tracks(unknown)[:3] == ["", "", ""]  # frames 0-2 need frame 2's pixel
+    assert gripper_tracks(unknown)[3] == str([128] * 10)
+    off_image = np.array([centre, [1.0, 0.5]])  # x = 1.0 is pixel 256, off the 256-px image
+    assert gripper_tracks(off_image) == ["", ""]
+
+
+def test_visible_objects_are_written_as_ecots_name_box_list():
+    boxes = [("the carrot", [10.7, 20.2, 60.0, 80.9]), ("the plate", (100, 110, 250, 240))]
+    assert visible_objects(boxes) == "the carrot [10, 20, 60, 80], the plate [100, 110, 250, 240]"
+    assert visible_objects([]) == ""
+    with pytest.raises(ValueError, match="x0, y0, x1, y1"):
+        visible_objects([("the cup", [1, 2, 3])])
