@@ -1,5 +1,5 @@
 """Hierarchical trajectory labels (numpy + hdbscan): segments, look-ahead targets, motion plans, and
-ECoT's per-frame move primitives."""
+ECoT's per-frame values (`labels.ecot`: move primitives, plan, gripper track, boxes)."""
 
 from lerobot_emma.labels.ecot import move_primitives
 from lerobot_emma.labels.gripper import binarize_gripper
