@@ -21,7 +21,7 @@ REASONING_REFRESHES = ("every_step", "every_n_steps", "until_segment_end")
 REUSE_SCOPES = ("high_level", "all_reasoning")
 LORA_TARGETS = ("llm", "all_linear")
 TINY_BACKBONE = "tiny"
-EMMA_PREFIX = "observation.emma."
+LABEL_PREFIXES = ("observation.emma.", "observation.ecot.")  # the datasets' label columns
 
 
 @PreTrainedConfig.register_subclass("emma")
@@ -257,11 +257,11 @@ class EmmaConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         """The policy needs its camera among the inputs and a 7-D action among the outputs.
 
-        The Emma columns (`observation.emma.*`) are removed from `input_features`: they are training
-        targets and a raw gripper pixel, read by the `emma_pack_inputs` step, and the normaliser must not
-        touch them (it cannot handle strings, and would rescale the pixel fractions).
+        The label columns (`observation.emma.*`, `observation.ecot.*`) are removed from `input_features`:
+        they are training targets and a raw gripper pixel, read by the `emma_pack_inputs` step, and the
+        normaliser must not touch them (it cannot handle strings, and would rescale the pixel fractions).
         """
-        for key in [k for k in self.input_features if k.startswith(EMMA_PREFIX)]:
+        for key in [k for k in self.input_features if k.startswith(LABEL_PREFIXES)]:
             del self.input_features[key]
         if self.input_features and self.camera_key not in self.input_features:
             cameras = [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL]

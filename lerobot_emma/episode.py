@@ -36,11 +36,17 @@ class Episode:
     # (T,) name of the scripted-expert phase that chose each frame's action (written as the
     # `provenance.phase` column); None for sources without phases (teleoperation, policies).
     phases: tuple[str, ...] | None = None
+    # object name -> (T, 4) box [x0, y0, x1, y1] in the first camera as fractions of width/height, NaN
+    # where out of view, when the source knows them (a simulator projects them exactly); ECoT's VISIBLE
+    # OBJECTS. None for sources without boxes.
+    object_boxes: dict[str, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         if self.steps is None:
             self.steps = np.arange(len(self.states), dtype=np.int64)
-        for name, value in (("gripper_px", self.gripper_px), ("phases", self.phases)):
+        tracks = {"gripper_px": self.gripper_px, "phases": self.phases}
+        tracks.update({f"object_boxes[{name!r}]": boxes for name, boxes in (self.object_boxes or {}).items()})
+        for name, value in tracks.items():
             if value is not None and len(value) != len(self.states):
                 raise ValueError(f"{name} has {len(value)} entries for {len(self.states)} frames")
 

@@ -42,7 +42,14 @@ from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.model.tokenization import load_llama2_tokenizer
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
-from lerobot_emma.reasoning.cot import EMMA_GRID, Ablations, CotFields, build_target, ids_to_bins
+from lerobot_emma.reasoning.cot import (
+    EMMA_GRID,
+    Ablations,
+    CotFields,
+    build_target,
+    gripper_positions,
+    ids_to_bins,
+)
 from lerobot_emma.reasoning.prompts import ecot_prompt, emma_x_prompt_ids, encode_prompt, openvla_prompt_ids
 
 RELEASE_FRAME = 256  # the release's detector finds the gripper in 256 x 256 frames ...
@@ -183,6 +190,28 @@ def _action_chunks(action: torch.Tensor, is_pad: torch.Tensor | None, batch: int
     return [chunk[keep] for chunk, keep in zip(chunks, real, strict=True)]
 
 
+def _ecot_fields(row: dict[str, Any], bins: list[list[int]]) -> CotFields:
+    """ECoT's tags from the dataset's `observation.ecot.*` columns (`labels.ecot`) and the Emma subtask
+    and reason (ECoT's SUBTASK, SUBTASK REASONING). TASK is the instruction: ECoT's LLM restated it."""
+    missing = [column for column in schema.ECOT_COLUMNS if row[column] is None]
+    if missing:
+        raise KeyError(
+            f"--policy.cot_format=ecot trains on the dataset's ECoT columns, and {missing} are not in the "
+            "batch: rebuild the dataset with this version of emma-build-dataset (or emma-record-expert)"
+        )
+    return CotFields(
+        task=row["task"],
+        plan=str(row[schema.ECOT_PLAN]),
+        visible_objects=str(row[schema.ECOT_VISIBLE_OBJECTS]),
+        reason=str(row["reason"] or ""),
+        subtask=str(row["subtask"] or ""),
+        move_reason=str(row[schema.ECOT_MOVE_REASON]),
+        move=str(row[schema.ECOT_MOVE]),
+        gripper_positions=gripper_positions(str(row[schema.ECOT_GRIPPER_POSITION])),
+        actions=bins,
+    )
+
+
 @ProcessorStepRegistry.register(name="emma_pack_inputs")
 @dataclass
 class EmmaPackInputsStep(ProcessorStep):
@@ -236,18 +265,18 @@ class EmmaPackInputsStep(ProcessorStep):
         `actions` is (K, 7): this step's action and the next ones, one POLICIES group each (K = 1 unless
         the policy's `chunk_size` is larger).
         """
-        if self.cot_format == "ecot":
-            raise NotImplementedError(
-                "ECoT training targets: the dataset has no TASK/PLAN/VISIBLE OBJECTS/MOVE REASONING/"
-                "GRIPPER POSITION columns to build them from"
-            )
         action_ids = self.action_tokenizer.encode(actions.detach().cpu().double().numpy())
+        bins = [ids_to_bins(group, self.action_tokenizer) for group in action_ids.tolist()]
+        if self.cot_format == "ecot":
+            fields = _ecot_fields(row, bins)
+            target = build_target(self.tokenizer, fields, "ecot", self.ablations, self.action_tokenizer)
+            return target.ids, target.action_positions
         fields = CotFields(
             subtask=str(row["subtask"] or ""),
             reason=str(row["reason"] or ""),
             gripper_next=row["lookahead"],
             movement=str(row["motion"] or ""),
-            actions=[ids_to_bins(group, self.action_tokenizer) for group in action_ids.tolist()],
+            actions=bins,
         )
         # A frame whose look-ahead pixel is unknown (NaN) is trained without its NEXT GRIPPER block.
         ablations = self.ablations
@@ -288,6 +317,7 @@ class EmmaPackInputsStep(ProcessorStep):
             "subtask": _as_list(observation.get(schema.SUBTASK), batch),
             "reason": _as_list(observation.get(schema.REASON), batch),
             "motion": _as_list(observation.get(schema.MOTION_PLAN), batch),
+            **{column: _as_list(observation.get(column), batch) for column in schema.ECOT_COLUMNS},
         }
         rows = [{name: values[b] for name, values in columns.items()} for b in range(batch)]
         for row in rows:

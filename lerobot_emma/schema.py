@@ -1,8 +1,8 @@
 """Emma dataset columns: names, dtypes and shapes. The single source the builder and the policy import.
 
-Emma columns are named `observation.emma.*` because LeRobot's data loader only carries `observation.*`,
-`action` and a few fixed keys into a training batch; provenance columns (`provenance.*`) are for people
-and tools reading the dataset and need not reach the policy.
+Emma columns are named `observation.emma.*` (ECoT's `observation.ecot.*`) because LeRobot's data loader
+only carries `observation.*`, `action` and a few fixed keys into a training batch; provenance columns
+(`provenance.*`) are for people and tools reading the dataset and need not reach the policy.
 """
 
 from __future__ import annotations
@@ -23,6 +23,13 @@ SUBTASK = "observation.emma.subtask"
 REASON = "observation.emma.reason"
 GRIPPER_PX = "observation.emma.gripper_px"
 LOOKAHEAD_GRIPPER_PX = "observation.emma.lookahead_gripper_px"
+# ECoT's per-frame values (`lerobot_emma.labels.ecot`), each the string ECoT writes after its tag; "" is
+# ECoT's own value for an unknown field. Its SUBTASK and SUBTASK REASONING are the columns above.
+ECOT_PLAN = "observation.ecot.plan"
+ECOT_VISIBLE_OBJECTS = "observation.ecot.visible_objects"
+ECOT_MOVE_REASON = "observation.ecot.move_reason"
+ECOT_MOVE = "observation.ecot.move"
+ECOT_GRIPPER_POSITION = "observation.ecot.gripper_position"
 
 SOURCE_FILE = "provenance.file_path"
 SOURCE_EPISODE_ID = "provenance.episode_id"
@@ -59,6 +66,28 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
         {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "gripper position at the look-ahead frame, same convention; NaN until localised",
     ),
+    ECOT_PLAN: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT PLAN: the subtasks from this frame's segment to the last, joined by ', ' "
+        "(empty until annotated)",
+    ),
+    ECOT_VISIBLE_OBJECTS: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT VISIBLE OBJECTS: `name [x0, y0, x1, y1], ...` on the 256-px image_0 (empty: no boxes)",
+    ),
+    ECOT_MOVE_REASON: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT MOVE REASONING: why this move (empty until an annotator writes it)",
+    ),
+    ECOT_MOVE: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT MOVE: the primitive movement over the next 3 steps, by ECoT's rules (e.g. `move forward left`)",
+    ),
+    ECOT_GRIPPER_POSITION: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT GRIPPER POSITION: this frame's gripper pixel and the next 4, `[x, y, ...]` on the 256-px "
+        "image_0 (empty when one is unknown or off the image)",
+    ),
     SOURCE_FILE: (
         {"dtype": "string", "shape": (1,), "names": None},
         "source of the episode: RLDS `episode_metadata/file_path` or the raw trajectory folder",
@@ -74,6 +103,7 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
 }
 NAN_UNTIL_FILLED = (GRIPPER_PX, LOOKAHEAD_GRIPPER_PX)
 EMMA_COLUMNS = tuple(EMMA_FEATURES)
+ECOT_COLUMNS = (ECOT_PLAN, ECOT_VISIBLE_OBJECTS, ECOT_MOVE_REASON, ECOT_MOVE, ECOT_GRIPPER_POSITION)
 
 
 def dataset_features(cameras: dict[str, tuple[int, int]], use_videos: bool) -> dict[str, dict]:

@@ -5,6 +5,8 @@ Episodes are written in *parts*: small LeRobot datasets under `<root>.parts/`, e
 `--resume` deletes unfinished parts and skips the episodes the finished ones hold (their source ordinals
 are in each part's manifest). At the end the parts are merged with LeRobot's `aggregate_datasets` into
 `<root>`, again via a `.partial` folder, with the dataset card and a JSON report of skipped episodes.
+Folders are deleted the same way round: renamed aside first (`.discarded`), then removed, so a run killed
+while deleting never leaves a part without its manifest or a dataset without its files.
 
 The episodes come from the BridgeV2 reader `cfg.source` names, or from an `EpisodeSource` passed to
 `build` (simulator rollouts, `lerobot_emma.envs.recorder`); either way they go through the same label ->
@@ -174,6 +176,20 @@ def _partial(path: Path) -> Path:
     return path.with_name(path.name + ".partial")
 
 
+def _discarded(path: Path) -> Path:
+    return path.with_name(path.name + ".discarded")
+
+
+def discard(path: Path) -> None:
+    """Delete a folder in one atomic step as readers see it (a rename), then remove its files."""
+    if not path.exists():
+        return
+    doomed = _discarded(path)
+    shutil.rmtree(doomed, ignore_errors=True)  # what a killed run left
+    os.replace(path, doomed)
+    shutil.rmtree(doomed)
+
+
 def _candidates(cfg: BuildConfig, source: EpisodeSource | None) -> Iterator[EpisodeCandidate]:
     if source is not None:
         found = source.candidates()
@@ -232,6 +248,8 @@ class PartWriter:
         }
         if prepared.gripper_note:
             entry["gripper"] = prepared.gripper_note
+        unknown = {column: sum(frame[column] == "" for frame in frames) for column in schema.ECOT_COLUMNS}
+        entry["ecot_unknown"] = {column: n for column, n in unknown.items() if n}
         self.manifest["converted"].append(entry)
 
     def skip(self, candidate: EpisodeCandidate, error: SkipEpisode) -> None:
@@ -264,8 +282,8 @@ def _prepare(cfg: BuildConfig, parts_dir: Path) -> None:
     root = cfg.dataset_root
     existing = root.exists() or parts_dir.exists()
     if existing and cfg.overwrite:
-        shutil.rmtree(root, ignore_errors=True)
-        shutil.rmtree(parts_dir, ignore_errors=True)
+        discard(root)
+        discard(parts_dir)
     elif existing and not cfg.resume:
         raise FileExistsError(
             f"{root} (or {parts_dir.name}) exists: pass --resume=true to continue or --overwrite=true"
@@ -344,10 +362,25 @@ def provenance(cfg: BuildConfig, source: EpisodeSource | None = None) -> dict:
     return settings
 
 
+def tallies(converted: list[dict]) -> dict[str, Counter]:
+    """The report's counts over converted episodes (manifest entries): what the gripper locator said (in
+    how many episodes), and how many frames have each ECoT value unknown (ECoT's `""`)."""
+    return {
+        "gripper_notes": Counter(item["gripper"] for item in converted if "gripper" in item),
+        "ecot_unknown_frames": sum((Counter(item.get("ecot_unknown", {})) for item in converted), Counter()),
+    }
+
+
 def assemble(
-    parts: list[Path], root: Path, repo_id: str, settings: dict, skipped: list[dict], gripper_notes: Counter
+    parts: list[Path],
+    root: Path,
+    repo_id: str,
+    settings: dict,
+    skipped: list[dict],
+    counts: dict[str, Counter],
 ) -> int:
-    """Merge parts (or shards) into `root` atomically; returns the number of episodes in it."""
+    """Merge parts (or shards) into `root` atomically, with `counts` (`tallies`) in the report; returns
+    the number of episodes in it."""
     with_data = [p for p in parts if (p / "meta" / "info.json").exists()]
     work = _partial(root)
     shutil.rmtree(work, ignore_errors=True)
@@ -365,10 +398,10 @@ def assemble(
         "skipped": len(skipped),
         "skipped_by_reason": dict(Counter(s["category"] for s in skipped)),
         "skipped_episodes": skipped,
-        "gripper_notes": dict(gripper_notes),  # what the gripper locator said, and for how many episodes
+        **{name: dict(count) for name, count in counts.items()},
     }
     (work / REPORT).write_text(json.dumps(report, indent=1))
-    shutil.rmtree(root, ignore_errors=True)  # a resumed run re-assembles from its parts
+    discard(root)  # a resumed run re-assembles from its parts
     os.replace(work, root)
     return episodes
 
@@ -378,6 +411,8 @@ def build(cfg: BuildConfig, source: EpisodeSource | None = None) -> BuildSummary
     `cfg.source` names); see the module docstring for the layout."""
     root = cfg.dataset_root
     parts_dir = root.with_name(root.name + ".parts")
+    for leftover in (_discarded(root), _discarded(parts_dir)):  # a run killed while deleting
+        shutil.rmtree(leftover, ignore_errors=True)
     if cfg.resume and (root / REPORT).exists() and not parts_dir.exists():
         report = read_report(root)  # finished earlier: nothing to resume
         return BuildSummary(root, report["converted"], report["skipped_episodes"])
@@ -386,10 +421,10 @@ def build(cfg: BuildConfig, source: EpisodeSource | None = None) -> BuildSummary
     parts = _committed_parts(parts_dir)
     manifests = _manifests(parts)
     skipped = [item for m in manifests for item in m["skipped"]]
-    notes = Counter(item["gripper"] for m in manifests for item in m["converted"] if "gripper" in item)
-    converted = assemble(parts, root, cfg.repo_id, provenance(cfg, source), skipped, notes)
+    counts = tallies([item for m in manifests for item in m["converted"]])
+    converted = assemble(parts, root, cfg.repo_id, provenance(cfg, source), skipped, counts)
     if converted:
-        shutil.rmtree(parts_dir)  # everything is in the dataset now
+        discard(parts_dir)  # everything is in the dataset now
     if cfg.push_to_hub and converted:
         push(root, cfg, source)
     return BuildSummary(root, converted, skipped)
@@ -410,5 +445,7 @@ def merge(inputs: list[Path], output: Path, repo_id: str) -> BuildSummary:
     reports = [read_report(path) for path in inputs]
     skipped = [item for report in reports for item in report["skipped_episodes"]]
     settings = {**reports[0]["settings"], "merged_from": [str(path) for path in inputs]}
-    notes = sum((Counter(report["gripper_notes"]) for report in reports), Counter())
-    return BuildSummary(output, assemble(inputs, output, repo_id, settings, skipped, notes), skipped)
+    counts = {
+        name: sum((Counter(report.get(name, {})) for report in reports), Counter()) for name in tallies([])
+    }
+    return BuildSummary(output, assemble(inputs, output, repo_id, settings, skipped, counts), skipped)

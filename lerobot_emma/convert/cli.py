@@ -27,8 +27,11 @@ def print_summary(summary: BuildSummary) -> None:
     print(f"\n{summary.converted} episodes converted, {len(summary.skipped)} skipped -> {summary.root}")
     for category, count in sorted(summary.by_reason.items()):
         print(f"  skipped {count:5d}  {category}")
-    for note, count in read_report(summary.root).get("gripper_notes", {}).items():
+    report = read_report(summary.root)
+    for note, count in report.get("gripper_notes", {}).items():
         print(f"  gripper pixels ({count} episodes): {note}")
+    for column, count in report.get("ecot_unknown_frames", {}).items():
+        print(f"  {column}: unknown (ECoT's empty value) in {count} frames")
     for item in summary.skipped[:10]:
         print(f"    {item['reason']}")
     if len(summary.skipped) > 10:

@@ -9,7 +9,7 @@ import numpy as np
 from lerobot_emma import schema
 from lerobot_emma.episode import Episode
 from lerobot_emma.images import squash
-from lerobot_emma.labels import TrajectoryLabels, binarize_gripper
+from lerobot_emma.labels import TrajectoryLabels, binarize_gripper, ecot
 
 # Written only for episodes that carry phases (`Episode.phases`, e.g. scripted-expert rollouts), so
 # BridgeV2 datasets keep exactly the schema's columns.
@@ -42,6 +42,9 @@ def relabel_actions(episode: Episode) -> Episode:
         steps=episode.steps[:-1],
         gripper_px=None if episode.gripper_px is None else episode.gripper_px[:-1],
         phases=None if episode.phases is None else episode.phases[:-1],
+        object_boxes=None
+        if episode.object_boxes is None
+        else {name: boxes[:-1] for name, boxes in episode.object_boxes.items()},
     )
 
 
@@ -86,6 +89,7 @@ def episode_frames(
         gripper_px = np.full((length, 2), np.nan, dtype=np.float32)
     subtasks = _per_frame(text.subtasks, labels, "subtasks")
     reasons = _per_frame(text.reasons, labels, "reasons")
+    ecot_values = ecot_columns(episode, labels, text, gripper_px)
     frames = []
     for t in range(length):
         target = int(labels.lookahead[t])
@@ -107,10 +111,46 @@ def episode_frames(
                 "task": episode.instruction,
             }
         )
+        frame.update({column: values[t] for column, values in ecot_values.items()})
         if episode.phases is not None:
             frame[PHASE] = episode.phases[t]
         frames.append(frame)
     return frames
+
+
+def ecot_columns(
+    episode: Episode, labels: TrajectoryLabels, text: SegmentText, gripper_px: np.ndarray
+) -> dict[str, list[str]]:
+    """ECoT's per-frame values (`labels.ecot`), ECoT's `""` where a value is not known (yet): no PLAN
+    before the subtasks are annotated, no MOVE for a 1-frame episode (ECoT fails on it), no VISIBLE
+    OBJECTS without the source's boxes (simulator recordings have them). MOVE REASONING stays empty: no
+    annotator prompt for it exists yet."""
+    length = len(episode)
+    unknown = [ecot.MISSING] * length
+    plan = ecot.plan_per_frame(text.subtasks, labels.segment_ids) if text.subtasks else unknown
+    return {
+        schema.ECOT_PLAN: plan,
+        schema.ECOT_VISIBLE_OBJECTS: _visible_objects(episode.object_boxes, length),
+        schema.ECOT_MOVE_REASON: unknown,
+        schema.ECOT_MOVE: ecot.move_primitives(episode.states) if length > 1 else unknown,
+        schema.ECOT_GRIPPER_POSITION: ecot.gripper_tracks(gripper_px),
+    }
+
+
+def _visible_objects(object_boxes: dict[str, np.ndarray] | None, length: int) -> list[str]:
+    """Per frame, ECoT's VISIBLE OBJECTS of the boxes in view, on its 256-px image_0."""
+    if object_boxes is None:
+        return [ecot.MISSING] * length
+    return [
+        ecot.visible_objects(
+            [
+                (name, boxes[t] * ecot.IMAGE_SIZE)
+                for name, boxes in object_boxes.items()
+                if np.isfinite(boxes[t]).all()
+            ]
+        )
+        for t in range(length)
+    ]
 
 
 def _per_frame(per_segment: tuple[str, ...], labels: TrajectoryLabels, name: str) -> list[str]:

@@ -18,7 +18,6 @@ tasks running at once gets its share (`task_annotator`). The pattern is LeRobot'
 from __future__ import annotations
 
 import shlex
-import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -28,7 +27,7 @@ from datatrove.executor import LocalPipelineExecutor, SlurmPipelineExecutor
 from datatrove.pipeline.base import PipelineStep
 
 from lerobot_emma.annotate import AnnotatorConfig
-from lerobot_emma.convert.builder import REPORT, BuildConfig, build, merge, push
+from lerobot_emma.convert.builder import REPORT, BuildConfig, build, discard, merge, push
 
 STEPS = ("shards", "merge", "push")
 
@@ -176,9 +175,9 @@ def _start_fresh(cfg: BuildConfig) -> None:
     """`--overwrite`: delete the dataset, its shards and the completion markers; otherwise refuse a root
     that this pipeline did not write (a rerun of the same command resumes without any flag)."""
     ours = logging_root(cfg).exists()
-    if cfg.overwrite:
-        for path in (cfg.root, shards_root(cfg), logging_root(cfg)):
-            shutil.rmtree(path, ignore_errors=True)
+    if cfg.overwrite:  # the completion markers first: a kill midway leaves no task marked done
+        for path in (logging_root(cfg), shards_root(cfg), cfg.root):
+            discard(path)
     elif cfg.root.exists() and not ours and not cfg.resume:
         raise FileExistsError(f"{cfg.root} exists: pass --resume=true to continue or --overwrite=true")
 

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from lerobot_emma.envs.conventions import bridge_state, bridge_to_env_action, pixel_fractions, project_points
-from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, resolve_task
+from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, OBJECT_BOXES_KEY, resolve_task
 from lerobot_emma.images import squash
 
 CAMERA = "3rd_view_camera"  # the Bridge twins' over-the-shoulder camera (Bridge's image_0)
@@ -119,6 +119,7 @@ class SimplerBridgeEnv(gym.Env):
         observation_width: int = 256,
         camera_name: str = "image_0",
         include_gripper_pixel: bool = True,
+        include_object_boxes: bool = False,
         terminate_on_success: bool = True,
         action_scale: float = 1.0,
         render_mode: str = "rgb_array",
@@ -126,9 +127,11 @@ class SimplerBridgeEnv(gym.Env):
         super().__init__()
         self.env_id = resolve_task(task).env_id
         self.layout_count = resolve_task(task).layouts
+        self.object_names = resolve_task(task).objects  # the source and target, as the instruction says
         self.height, self.width = observation_height, observation_width
         self.camera_name = camera_name
         self.include_gripper_pixel = include_gripper_pixel
+        self.include_object_boxes = include_object_boxes
         self.terminate_on_success = terminate_on_success
         self.action_scale = action_scale
         self.render_mode = render_mode
@@ -140,6 +143,8 @@ class SimplerBridgeEnv(gym.Env):
         }
         if include_gripper_pixel:
             spaces[GRIPPER_PX_KEY] = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        if include_object_boxes:
+            spaces[OBJECT_BOXES_KEY] = gym.spaces.Box(0.0, 1.0, (2, 4), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
         low, high = np.array([-1.0] * 6 + [0.0], np.float32), np.ones(7, np.float32)
         self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
@@ -237,6 +242,8 @@ class SimplerBridgeEnv(gym.Env):
         }
         if self.include_gripper_pixel:
             observation[GRIPPER_PX_KEY] = self.gripper_pixel(raw)
+        if self.include_object_boxes:
+            observation[OBJECT_BOXES_KEY] = self.object_boxes(raw)
         return observation
 
     def state(self) -> np.ndarray:
@@ -252,6 +259,35 @@ class SimplerBridgeEnv(gym.Env):
         pixels = project_points(tcp, _numpy(params["extrinsic_cv"]), _numpy(params["intrinsic_cv"]))
         height, width = self._frame.shape[:2]
         return pixel_fractions(pixels, width, height)[0]
+
+    def object_boxes(self, raw: dict[str, Any]) -> np.ndarray:
+        """Privileged: (2, 4) image boxes of the source and target, [x0, y0, x1, y1] fractions of
+        width/height: the 8 corners of each object's 3-D bounding box projected, their extent clipped to
+        the image; NaN when the object is out of view."""
+        params = raw["sensor_param"][CAMERA]
+        extrinsic, intrinsic = _numpy(params["extrinsic_cv"]), _numpy(params["intrinsic_cv"])
+        height, width = self._frame.shape[:2]
+        boxes = np.full((2, 4), np.nan, dtype=np.float32)
+        for k, name in enumerate((self.sim.source_obj_name, self.sim.target_obj_name)):
+            corners = pixel_fractions(
+                project_points(self._corners(name), extrinsic, intrinsic), width, height
+            )
+            low, high = np.clip(corners.min(axis=0), 0, 1), np.clip(corners.max(axis=0), 0, 1)
+            if np.isfinite(corners).all() and (low < high).all():
+                boxes[k] = [*low, *high]
+        return boxes
+
+    def _corners(self, name: str) -> np.ndarray:
+        """(8, 3) world corners of an object's (scaled) model bounding box at its pose."""
+        from scipy.spatial.transform import Rotation
+
+        pose = self.sim.objs[name].pose
+        rotation = Rotation.from_quat(_numpy(pose.q), scalar_first=True).as_matrix()
+        box = self.sim.model_db[name]["bbox"]
+        scale = float(self.sim.episode_model_scales[name])
+        low, high = np.asarray(box["min"]) * scale, np.asarray(box["max"]) * scale
+        local = np.array([[(low, high)[i >> b & 1][b] for b in range(3)] for i in range(8)])
+        return _numpy(pose.p) + local @ rotation.T
 
     def objects(self) -> dict[str, ObjectPose]:
         """Privileged: the source and target objects' boxes in the robot base frame."""

@@ -29,7 +29,12 @@ from lerobot_emma.convert import BuildConfig, BuildSummary, build
 from lerobot_emma.convert.episodes import SkipEpisode
 from lerobot_emma.envs.expert import OPEN, BridgeExpert, ExpertConfig, expert_config
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv, SimSetupError, check_sim_setup
-from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, SimplerBridgeEnvConfig
+from lerobot_emma.envs.simpler_bridge import (
+    CONTROL_FPS,
+    GRIPPER_PX_KEY,
+    OBJECT_BOXES_KEY,
+    SimplerBridgeEnvConfig,
+)
 from lerobot_emma.episode import Episode, EpisodeCandidate, EpisodeSource
 
 SOURCE_PREFIX = "maniskill3/"  # Episode.source = maniskill3/<env id>; Episode.episode_id = the seed
@@ -219,7 +224,16 @@ def _episode(env: SimplerBridgeEnv, seed: int, steps: list[Step]) -> Episode:
         episode_id=seed,
         gripper_px=np.stack([step.observation[GRIPPER_PX_KEY] for step in steps]),
         phases=None if phases[0] is None else phases,
+        object_boxes=_object_boxes(env, steps),
     )
+
+
+def _object_boxes(env: SimplerBridgeEnv, steps: list[Step]) -> dict[str, np.ndarray] | None:
+    """Name -> (T, 4) image boxes, from an env built with `include_object_boxes`."""
+    if not env.include_object_boxes:
+        return None
+    boxes = np.stack([step.observation[OBJECT_BOXES_KEY] for step in steps])  # (T, 2, 4)
+    return {name: boxes[:, k] for k, name in enumerate(env.object_names)}
 
 
 @dataclass
@@ -288,13 +302,15 @@ class RecordConfig:
 
 
 def _env_config(cfg: RecordConfig, task: str) -> SimplerBridgeEnvConfig:
-    """The task's env settings (validated like `--env.*`); recordings keep going after success."""
+    """The task's env settings (validated like `--env.*`); recordings keep going after success and
+    observe the objects' boxes."""
     return SimplerBridgeEnvConfig(
         task=task,
         episode_length=cfg.episode_length,
         observation_height=cfg.observation_height,
         observation_width=cfg.observation_width,
         include_gripper_pixel=True,
+        include_object_boxes=True,
         terminate_on_success=False,
     )
 

@@ -16,25 +16,29 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import freeze_after_episode_end
 
 GYM_ID = "lerobot_emma/SimplerBridge-v0"
+OBJECT_BOXES_KEY = "emma.object_boxes"  # privileged, for recordings: (2, 4) boxes, see SimplerBridgeEnv
 GRIPPER_PX_KEY = "emma.gripper_px"  # LeRobot's preprocess_observation makes it observation.emma.gripper_px
 CONTROL_FPS = 5  # the Bridge twins' control rate (sim 500 Hz), as BridgeData V2 was recorded
 
 
 @dataclass(frozen=True)
 class BridgeTask:
-    """One ManiSkill3 Bridge task: its env id, its own step limit and its number of object layouts
-    (`episode_id` is taken modulo it)."""
+    """One ManiSkill3 Bridge task: its env id, its own step limit, its number of object layouts
+    (`episode_id` is taken modulo it) and what its instruction calls the source and target objects."""
 
     env_id: str
     max_steps: int
+    objects: tuple[str, str]
     layouts: int = 24
 
 
 TASKS: dict[str, BridgeTask] = {
-    "put_carrot_on_plate": BridgeTask("PutCarrotOnPlateInScene-v1", 60),
-    "put_spoon_on_towel": BridgeTask("PutSpoonOnTableClothInScene-v1", 60),
-    "stack_green_block_on_yellow_block": BridgeTask("StackGreenCubeOnYellowCubeBakedTexInScene-v1", 60),
-    "put_eggplant_in_basket": BridgeTask("PutEggplantInBasketScene-v1", 120, layouts=64),
+    "put_carrot_on_plate": BridgeTask("PutCarrotOnPlateInScene-v1", 60, ("carrot", "plate")),
+    "put_spoon_on_towel": BridgeTask("PutSpoonOnTableClothInScene-v1", 60, ("spoon", "towel")),
+    "stack_green_block_on_yellow_block": BridgeTask(
+        "StackGreenCubeOnYellowCubeBakedTexInScene-v1", 60, ("green block", "yellow block")
+    ),
+    "put_eggplant_in_basket": BridgeTask("PutEggplantInBasketScene-v1", 120, ("eggplant", "basket"), 64),
 }
 
 
@@ -81,6 +85,10 @@ class SimplerBridgeEnvConfig(EnvConfig):
     # describes) projected into the image, as (x, y) fractions of width/height, the unit of
     # `observation.emma.gripper_px`. It stands in for Emma-X's OWLv2+SAM gripper detector at inference.
     include_gripper_pixel: bool = True
+    # Privileged, for recordings (ECoT's VISIBLE OBJECTS), not a policy input: also observe the source
+    # and target objects' boxes in the image, `emma.object_boxes` (2, 4), each the image box of the
+    # object's 3-D bounding box projected, [x0, y0, x1, y1] fractions of width/height, NaN out of view.
+    include_object_boxes: bool = False
     # End the episode (terminated=True) once the task reports success; recorders may keep going instead.
     terminate_on_success: bool = True
     # SimplerEnv's action_scale: multiplies the translation and the rotation vector.
@@ -130,6 +138,7 @@ class SimplerBridgeEnvConfig(EnvConfig):
             "observation_width": self.observation_width,
             "camera_name": self.camera_name,
             "include_gripper_pixel": self.include_gripper_pixel,
+            "include_object_boxes": self.include_object_boxes,
             "terminate_on_success": self.terminate_on_success,
             "action_scale": self.action_scale,
         }

@@ -79,8 +79,8 @@ class CotFields:
 
     `gripper_next` is the look-ahead pixel on the 224 grid (unclamped, as the release writes it);
     `actions` are groups of 7 bins (0..255).
-    The ECoT-only fields: `gripper_positions` are 256-grid pixels, `visible_objects` the rendered
-    `name [x0, y0, x1, y1], ...` string, `move` the move primitive.
+    The ECoT-only fields: `gripper_positions` are 256-grid pixels (none: ECoT's empty value),
+    `visible_objects` the rendered `name [x0, y0, x1, y1], ...` string, `move` the move primitive.
     """
 
     subtask: str = ""
@@ -181,7 +181,7 @@ def _ecot_tag_values(fields: CotFields, ablations: Ablations) -> list[tuple[str,
         ("SUBTASK", fields.subtask),
         ("MOVE REASONING", fields.move_reason),
         ("MOVE", fields.move),
-        ("GRIPPER POSITION", f"[{flat}]"),
+        ("GRIPPER POSITION", f"[{flat}]" if fields.gripper_positions else ""),  # ECoT's empty value
     ]
     return [(tag, value) for tag, value in pairs if tag not in _ecot_dropped(ablations)]
 
@@ -337,14 +337,27 @@ def _parse_point(value: str | None, name: str, problems: list[str]) -> tuple[int
 
 
 def _parse_points(value: str | None, problems: list[str]) -> list[tuple[int, int]] | None:
+    """ECoT's flat `[x0, y0, x1, y1, ...]` on the 256 grid; `""` (its value for no track) is no points."""
     if value is None:
         return None
+    if not value:
+        return []
     match = _POINTS_RE.match(value)
     numbers = [int(v) for v in match.group(1).split(",")] if match and match.group(1) else []
     if match is None or len(numbers) % 2 or not all(0 <= v < ECOT_GRID for v in numbers):
         problems.append(f"GRIPPER POSITION is not a list of {ECOT_GRID}-grid points: {value[:40]!r}")
         return None
     return list(zip(numbers[::2], numbers[1::2], strict=True))
+
+
+def gripper_positions(value: str) -> list[tuple[int, int]]:
+    """A GRIPPER POSITION value as ECoT writes it (`observation.ecot.gripper_position`) as its points;
+    `""` (unknown) is none. `ValueError` when it is not one."""
+    problems: list[str] = []
+    points = _parse_points(value, problems)
+    if points is None:
+        raise ValueError(problems[0])
+    return points
 
 
 def _parse_plan(movement: str | None, problems: list[str]) -> MotionPlan | None:

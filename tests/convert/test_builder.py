@@ -20,7 +20,7 @@ from lerobot_emma.bridge import read_rlds
 from lerobot_emma.convert import BuildConfig, build, read_report
 from lerobot_emma.convert.cli import main
 from lerobot_emma.convert.finish import persistent_rows
-from lerobot_emma.labels import parse_motion_plan
+from lerobot_emma.labels import ecot, parse_motion_plan
 
 
 def _build(data_dir: Path, root: Path, **overrides) -> LeRobotDataset:
@@ -89,6 +89,32 @@ def test_emma_columns_are_consistent(png_dataset: LeRobotDataset):
             found = [r for r in language if r["style"] == style]
             assert [r["content"] for r in found] == [rows[s][column] for s in starts]
             assert [r["timestamp"] for r in found] == [float(rows[s]["timestamp"]) for s in starts]
+
+
+def test_ecot_columns_follow_ecots_rules_and_the_report_counts_the_unknown(
+    png_dataset: LeRobotDataset, source_episodes
+):
+    unknown = dict.fromkeys(schema.ECOT_COLUMNS, 0)
+    for index, episode in enumerate(source_episodes):
+        rows = _episode_rows(png_dataset, index)
+        segments = [int(r[schema.SEGMENT_INDEX]) for r in rows]
+        subtasks = [
+            next(r[schema.SUBTASK] for r in rows if int(r[schema.SEGMENT_INDEX]) == s)
+            for s in range(max(segments) + 1)
+        ]
+        assert [r[schema.ECOT_MOVE] for r in rows] == ecot.move_primitives(episode.states)
+        assert [r[schema.ECOT_PLAN] for r in rows] == ecot.plan_per_frame(subtasks, segments)
+        assert rows[0][schema.ECOT_PLAN] == ", ".join(subtasks)  # the whole plan at the start
+        assert all(r[schema.ECOT_GRIPPER_POSITION] == "" for r in rows)  # no gripper pixel located
+        for column in schema.ECOT_COLUMNS:
+            unknown[column] += sum(r[column] == "" for r in rows)
+    assert (
+        unknown[schema.ECOT_VISIBLE_OBJECTS]
+        == unknown[schema.ECOT_MOVE_REASON]
+        == png_dataset.meta.total_frames
+    )
+    report = read_report(png_dataset.root)["ecot_unknown_frames"]
+    assert report == {column: n for column, n in unknown.items() if n}
 
 
 def test_emma_columns_survive_into_a_training_batch(png_dataset: LeRobotDataset):

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +74,36 @@ def test_resume_after_kill_9_neither_loses_nor_duplicates(bridge_rlds_sample: Pa
     _assert_same_episodes(root, expected)
     assert read_report(root)["converted"] == 25
     assert not parts.exists() and not list(tmp_path.glob("*.partial"))
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL: nothing after it runs."""
+
+
+def test_a_run_killed_while_deleting_its_parts_is_finished_by_rerunning(
+    bridge_rlds_sample: Path, tmp_path: Path, monkeypatch
+):
+    """The parts are deleted file by file once merged: a kill midway must not leave a part that lost
+    its manifest where a rerun reads the finished parts."""
+    root = tmp_path / "ds"
+    config = BuildConfig(
+        data_dir=bridge_rlds_sample, root=root, limit=2, use_videos=False, episodes_per_part=1
+    )
+    delete = shutil.rmtree
+
+    def killed_midway(path, *args, **kwargs):
+        if Path(path).name.startswith("ds.parts") and Path(path).exists():
+            next(Path(path).glob("part-*/emma_part.json")).unlink()  # the first file gone, then the kill
+            raise _Killed
+        delete(path, *args, **kwargs)
+
+    monkeypatch.setattr(shutil, "rmtree", killed_midway)
+    with pytest.raises(_Killed):
+        build(config)
+    monkeypatch.setattr(shutil, "rmtree", delete)
+    assert build(replace(config, resume=True)).converted == 2
+    assert read_report(root)["converted"] == 2 and LeRobotDataset(REPO, root=root).meta.total_episodes == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no parts, nothing left half deleted
 
 
 def test_shards_are_independent_and_merge_back(bridge_rlds_sample: Path, tmp_path: Path, expected):

@@ -91,3 +91,28 @@ def test_a_replay_action_changes_the_frames_not_the_labels(carrot_env):
     assert not np.array_equal(snapped.episode.states, plain.episode.states)
     with pytest.raises(ValueError, match="drop_noops"):
         rollout(carrot_env, ExpertActor(), seed=3, max_steps=60, replay_action=_snap)
+
+
+def _inside(point: np.ndarray, box: np.ndarray) -> bool:
+    return bool((box[:2] <= point).all() and (point <= box[2:]).all())
+
+
+def test_object_boxes_hold_the_carrot_where_it_is_grasped_and_on_the_plate_at_the_end(sim_ready):
+    """The projected boxes (ECoT's VISIBLE OBJECTS in recordings) are where the objects are: the gripper
+    closes inside the carrot's box, and the carrot ends inside the plate's."""
+    from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv
+
+    env = SimplerBridgeEnv("put_carrot_on_plate", include_object_boxes=True, terminate_on_success=False)
+    try:
+        result = rollout(env, ExpertActor(), seed=1, max_steps=60)
+    finally:
+        env.close()
+    episode = result.episode
+    assert result.success and sorted(episode.object_boxes) == ["carrot", "plate"]
+    carrot, plate = episode.object_boxes["carrot"], episode.object_boxes["plate"]
+    assert np.isfinite(carrot).all() and np.isfinite(plate).all()
+    assert ((carrot >= 0) & (carrot <= 1)).all() and (carrot[:, :2] < carrot[:, 2:]).all()
+    grasp = episode.phases.index("grasp")
+    assert _inside(episode.gripper_px[grasp], carrot[grasp])
+    centre = (carrot[-1, :2] + carrot[-1, 2:]) / 2
+    assert _inside(centre, plate[-1]) and not _inside((carrot[0, :2] + carrot[0, 2:]) / 2, plate[0])

@@ -4,6 +4,7 @@ track and the expert's phases. The first test needs no simulator; the others use
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from lerobot_emma.convert import BuildConfig, build
 from lerobot_emma.convert.episodes import KNOWN_TRACK, SkipEpisode
 from lerobot_emma.convert.frames import PHASE
 from lerobot_emma.episode import Episode, EpisodeCandidate, EpisodeSource
-from lerobot_emma.labels import label_trajectory
+from lerobot_emma.labels import ecot, label_trajectory
 
 REPO_ID = "local/sim_expert"
 
@@ -81,6 +82,17 @@ def test_recorded_demos_load_with_the_bridge_columns(sim_dataset: Path):
     assert set(columns[schema.SOURCE_FILE]) == {"maniskill3/PutCarrotOnPlateInScene-v1"}
     assert sorted(set(columns[schema.SOURCE_EPISODE_ID].ravel())) == [0, 1]  # episode id = seed = layout
     assert columns[PHASE][0] == "approach"
+
+
+def test_recorded_demos_carry_ecots_values_with_the_objects_boxes(sim_dataset: Path):
+    columns = _columns(sim_dataset)
+    for episode in (0, 1):
+        rows = columns["episode_index"] == episode
+        tracks = ecot.gripper_tracks(columns[schema.GRIPPER_PX][rows])
+        assert list(columns[schema.ECOT_GRIPPER_POSITION][rows]) == tracks and all(tracks)
+        assert list(columns[schema.ECOT_MOVE][rows]) == ecot.move_primitives(columns[schema.STATE][rows])
+        for objects in columns[schema.ECOT_VISIBLE_OBJECTS][rows]:
+            assert re.fullmatch(r"carrot \[\d+, \d+, \d+, \d+\], plate \[\d+, \d+, \d+, \d+\]", objects)
 
 
 def test_recorded_demos_label_like_the_labeller(sim_dataset: Path):

@@ -60,3 +60,14 @@ def test_lerobot_train_with_internal_lora_saves_only_adapters(
     loaded = EmmaPolicy.from_pretrained(checkpoint)
     state = loaded.state_dict()
     assert all(torch.equal(state[k], v) for k, v in saved.items())
+
+
+def test_lerobot_train_ecot_trains_on_the_datasets_ecot_columns(
+    emma_dataset_root: Path, shared_dir: Path, tmp_path: Path
+):
+    output = tmp_path / "train"
+    flags = ["--policy.cot_format=ecot", "--steps=4", "--batch_size=2", "--log_freq=2", "--save_freq=4"]
+    log = lerobot_train(emma_dataset_root, shared_dir, output, *flags)
+    assert [int(step) for step, _ in LOSS.findall(log)] == [2, 4], log[-3000:]
+    policy = EmmaPolicy.from_pretrained(output / "checkpoints" / "000004" / "pretrained_model")
+    assert policy.config.cot_format == "ecot"

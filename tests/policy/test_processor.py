@@ -35,7 +35,7 @@ from lerobot_emma.processor_emma import (
     pixel_on_grid,
 )
 from lerobot_emma.reasoning.cot import parse_generated
-from lerobot_emma.reasoning.prompts import emma_x_prompt_ids
+from lerobot_emma.reasoning.prompts import VICUNA_SYSTEM_PROMPT, emma_x_prompt_ids
 
 STANDARD_STEPS = {
     "rename_observations_processor",
@@ -64,7 +64,9 @@ def test_pipelines_hold_the_standard_and_emma_steps(make_tiny):
 
 def test_emma_columns_are_not_normalised_inputs(make_tiny):
     policy, _, _ = make_tiny()
-    assert not [k for k in policy.config.input_features if k.startswith("observation.emma.")]
+    assert not [
+        k for k in policy.config.input_features if k.startswith(("observation.emma.", "observation.ecot."))
+    ]
     assert policy.config.camera_key in policy.config.input_features
 
 
@@ -213,6 +215,49 @@ def test_off_grid_pixels_reach_prompt_and_target_unclamped(make_tiny, emma_datas
     assert "NEXT GRIPPER: [-2, 229]" in policy.tokenizer.decode(target)
     parsed = parse_generated(target, policy.tokenizer, policy.action_tokenizer, "emma_x")
     assert parsed.gripper_next == (-2, 229) and parsed.complete
+
+
+def test_an_ecot_training_row_is_ecots_whole_string_tokenised(make_tiny, emma_dataset):
+    """ECoT's `{prompt} {TAG value ...} ACTION: {7 action chars}</s>` from the row's columns
+    (`../shared/reference/ecot.md` §1.2-1.4): an empty value leaves its tag followed by two spaces."""
+    policy, pre, _ = make_tiny(cot_format="ecot")
+    raw = raw_batch(emma_dataset, [0, 7])
+    column = {name: raw[getattr(schema, name)] for name in ("ECOT_PLAN", "ECOT_MOVE", "REASON", "SUBTASK")}
+    tracks = raw[schema.ECOT_GRIPPER_POSITION] = ["[1, 2, 3, 4, 5, 6, 7, 8, 9, 10]", ""]  # one unknown
+    objects = raw[schema.ECOT_VISIBLE_OBJECTS] = ["the pot [10, 20, 30, 40], the towel [1, 2, 3, 4]", ""]
+    batch = pre(raw)
+    tok = policy.tokenizer
+    for b in range(2):
+        ids = batch[INPUT_IDS][b, : int(batch[ATTENTION_MASK][b].sum())].tolist()
+        actions = "".join(tok.convert_ids_to_tokens(ids[-8:-1]))
+        task = raw["task"][b]
+        text = (
+            f"{VICUNA_SYSTEM_PROMPT} USER: What action should the robot take to {task.lower()}? ASSISTANT: "
+            f"TASK: {task} PLAN: {column['ECOT_PLAN'][b]} VISIBLE OBJECTS: {objects[b]} "
+            f"SUBTASK REASONING: {column['REASON'][b]} SUBTASK: {column['SUBTASK'][b]} MOVE REASONING:  "
+            f"MOVE: {column['ECOT_MOVE'][b]} GRIPPER POSITION: {tracks[b]} "
+            f"ACTION: {actions}</s>"
+        )
+        assert ids == tok(text)["input_ids"]
+        assert (
+            int(batch[ACTION_MASK][b].sum()) == 7 and batch[ACTION_MASK][b, len(ids) - 8 : len(ids) - 1].all()
+        )
+        n = int(batch[PROMPT_LENGTH][b])
+        parsed = parse_generated(ids[n:], tok, policy.action_tokenizer, "ecot")
+        assert (
+            parsed.complete
+            and parsed.plan == raw[schema.ECOT_PLAN][b]
+            and parsed.move == raw[schema.ECOT_MOVE][b]
+        )
+    assert " GRIPPER POSITION:  ACTION: " in tok.decode(batch[INPUT_IDS][1])
+
+
+def test_ecot_training_on_a_dataset_without_ecot_columns_says_what_to_rebuild(make_tiny, emma_dataset):
+    _, pre, _ = make_tiny(cot_format="ecot")
+    raw = raw_batch(emma_dataset, [0])
+    del raw[schema.ECOT_MOVE]
+    with pytest.raises(KeyError, match=r"observation\.ecot\.move.*rebuild the dataset"):
+        pre(raw)
 
 
 def test_pack_step_serialises_plain_values_only(make_tiny):

@@ -127,6 +127,15 @@ def test_ecot_layout(tok):
     )
 
 
+def test_an_unknown_gripper_track_is_ecots_empty_value(tok):
+    """ECoT writes `""` for no track, so its tag is followed by two spaces (`ecot.md` §1.4, §3.3)."""
+    fields = CotFields(**{**ONE_STEP.__dict__, "gripper_positions": []})
+    text = target_text(tok, fields, "ecot")
+    assert text.endswith(f"MOVE: move up GRIPPER POSITION:  ACTION: {_chars(tok, ONE_STEP.actions[0])}")
+    parsed = parse_generated(build_target(tok, fields, "ecot").ids, tok, AT, "ecot")
+    assert parsed.complete and parsed.gripper_positions == []
+
+
 def test_openvla_target_is_seven_ids_and_eos(tok):
     target = build_target(tok, ONE_STEP, "openvla")
     assert target.ids == [*bins_to_ids(ONE_STEP.actions[0], AT), 2]

@@ -41,8 +41,9 @@ def test_lerobot_viewer_records_every_frame_of_an_episode(video_dataset: Path, t
     store = rerun.experimental.RrdReader(str(recording)).store()
     entities = {column.entity_path for column in store.schema().component_columns()}
     assert {"/observation.images.image_0", "/action", "/state"} <= entities
-    rows = re.search(r"/observation\.images\.image_0 rows=(\d+)", store.summary())
-    assert rows and int(rows.group(1)) == 10  # the episode's 10 frames
+    # One summary line per chunk; how rerun's batcher splits the rows into chunks varies from run to run.
+    rows = re.findall(r"^/observation\.images\.image_0 rows=(\d+)", store.summary(), flags=re.MULTILINE)
+    assert sum(map(int, rows)) == 10  # the episode's 10 frames
 
 
 def test_lerobot_dataset_info_reads_our_dataset(video_dataset: Path):
