@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from lerobot.datasets import LeRobotDataset
+from policy_fixtures import run_module
 
 from lerobot_emma import schema
 from lerobot_emma.convert import BuildConfig, build
@@ -125,3 +126,27 @@ def test_record_config_takes_explicit_seeds_and_checks_them():
     for bad in ({"seeds": [1, 1]}, {"seeds": [-1]}, {"action_noise": -0.1}, {"start_yaw": -0.1}):
         with pytest.raises(ValueError):
             RecordConfig(**bad)
+
+
+def test_lerobot_train_ecot_on_recorded_demos(sim_dataset: Path, shared_dir: Path, tmp_path: Path):
+    """ECoT's targets from simulator demos, whose GRIPPER POSITION and VISIBLE OBJECTS are all known."""
+    output = tmp_path / "train"
+    args = [
+        "--policy.type=emma",
+        "--policy.backbone=tiny",
+        "--policy.cot_format=ecot",
+        "--policy.dtype=float32",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={sim_dataset}",
+        "--num_workers=0",
+        "--steps=2",
+        "--batch_size=2",
+        "--log_freq=1",
+        "--save_freq=2",
+        f"--output_dir={output}",
+    ]
+    log = run_module("lerobot.scripts.lerobot_train", args, shared_dir, tmp_path)
+    assert re.findall(r"step:(\d+) .*? loss:[0-9.]+", log) == ["1", "2"], log[-3000:]
+    assert (output / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
