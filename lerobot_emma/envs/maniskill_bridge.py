@@ -279,28 +279,28 @@ class SimplerBridgeEnv(gym.Env):
 
     def _corners(self, name: str) -> np.ndarray:
         """(8, 3) world corners of an object's (scaled) model bounding box at its pose."""
-        from scipy.spatial.transform import Rotation
-
         pose = self.sim.objs[name].pose
-        rotation = Rotation.from_quat(_numpy(pose.q), scalar_first=True).as_matrix()
-        box = self.sim.model_db[name]["bbox"]
-        scale = float(self.sim.episode_model_scales[name])
-        low, high = np.asarray(box["min"]) * scale, np.asarray(box["max"]) * scale
+        rotation, low, high = self._model_box(name, pose)
         local = np.array([[(low, high)[i >> b & 1][b] for b in range(3)] for i in range(8)])
         return _numpy(pose.p) + local @ rotation.T
 
-    def objects(self) -> dict[str, ObjectPose]:
-        """Privileged: the source and target objects' boxes in the robot base frame."""
+    def _model_box(self, name: str, pose: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rotation of `pose`, and the low and high corners of the object's scaled model bounding box
+        in its own frame."""
         from scipy.spatial.transform import Rotation
 
+        rotation = Rotation.from_quat(_numpy(pose.q), scalar_first=True).as_matrix()
+        box = self.sim.model_db[name]["bbox"]
+        scale = float(self.sim.episode_model_scales[name])
+        return rotation, np.asarray(box["min"]) * scale, np.asarray(box["max"]) * scale
+
+    def objects(self) -> dict[str, ObjectPose]:
+        """Privileged: the source and target objects' boxes in the robot base frame."""
         to_base = self.sim.agent.robot.pose.inv()
         poses = {}
         for role, name in (("source", self.sim.source_obj_name), ("target", self.sim.target_obj_name)):
             pose = to_base * self.sim.objs[name].pose
-            rotation = Rotation.from_quat(_numpy(pose.q), scalar_first=True).as_matrix()
-            box = self.sim.model_db[name]["bbox"]
-            scale = float(self.sim.episode_model_scales[name])
-            low, high = np.asarray(box["min"]) * scale, np.asarray(box["max"]) * scale
+            rotation, low, high = self._model_box(name, pose)
             centre = _numpy(pose.p) + rotation @ ((low + high) / 2)
             poses[role] = ObjectPose(centre=centre, rotation=rotation, half_size=(high - low) / 2)
         return poses
