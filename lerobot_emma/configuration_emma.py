@@ -17,7 +17,8 @@ from lerobot_emma.reasoning.gripper_conventions import GRIPPER_TRANSFORMS
 
 COT_FORMATS = ("emma_x", "ecot", "openvla")
 GRIPPER_SOURCES = ("dataset", "none")
-REASONING_REFRESHES = ("every_step", "every_n_steps", "until_segment_end")
+REASONING_REFRESHES = ("every_step", "every_n_steps", "until_segment_end", "background")
+BACKGROUND_FIRST_STEPS = ("generate", "act")
 REUSE_SCOPES = ("high_level", "all_reasoning")
 LORA_TARGETS = ("llm", "all_linear")
 TINY_BACKBONE = "tiny"
@@ -66,11 +67,26 @@ class EmmaConfig(PreTrainedConfig):
     # - `until_segment_end`: as `every_n_steps`, but also refresh as soon as the current gripper pixel
     #   (`observation.emma.gripper_px`) is within `segment_end_threshold_px` of the cached NEXT GRIPPER
     #   look-ahead, i.e. the predicted segment end is reached; without both pixels, the N-step rule alone.
+    # - `background`: every step acts on the latest complete reasoning (the `all_reasoning` reuse: its 7
+    #   action ids after the cached reasoning), while the next reasoning is generated on a recent frame,
+    #   `background_tokens_per_step` tokens per step, in the same forward passes as the action ids; it
+    #   replaces the one in use once it ends and parses (`refresh.Background`). No step runs a full
+    #   generation (with `background_first_step=generate`, the episode's first does).
+    # (`refresh.py` has one class per mode.)
     reasoning_refresh: str = "every_step"
     # N of `every_n_steps`, and the longest reuse of `until_segment_end` (5 = ECoT's `max_freezing_time`).
     reasoning_refresh_steps: int = 5
     # `until_segment_end`: distance on the 224 grid at which the look-ahead counts as reached.
     segment_end_threshold_px: float = 10.0
+    # `background`: tokens of the pending reasoning generated per control step. The 7 action ids take 6
+    # forward passes, which the pending row shares; each token beyond 6 costs a pass of its own. At 6 a
+    # ~140-id Emma-X answer is ready every ~24 steps; 8 gives ~18 steps for two more passes per step.
+    background_tokens_per_step: int = 6
+    # `background`, the episode's first steps, before any reasoning exists: `act` after the action marker
+    # alone, unreasoned as OpenVLA, until the first background answer is in (every step bounded; the first
+    # ~24 steps without reasoning); `generate` the whole reasoning on the first step and act on it (a
+    # reasoned start, for one full-generation step while the robot is still at its start).
+    background_first_step: str = "act"
     # What a reuse keeps: `high_level` = everything before the low-level part (Emma-X: REASONING, SUBTASK,
     # NEXT GRIPPER; MOVEMENT + POLICIES are regenerated); `all_reasoning` = the movement and the action
     # marker too, so a reuse decodes only action ids: 7, as OpenVLA, unless `execute_action_chunk` (ECoT's
@@ -162,6 +178,20 @@ class EmmaConfig(PreTrainedConfig):
         if self.gripper_transform not in GRIPPER_TRANSFORMS:
             raise ValueError(
                 f"gripper_transform must be one of {GRIPPER_TRANSFORMS}, got {self.gripper_transform!r}"
+            )
+        if self.background_first_step not in BACKGROUND_FIRST_STEPS:
+            raise ValueError(
+                f"background_first_step must be one of {BACKGROUND_FIRST_STEPS}, "
+                f"got {self.background_first_step!r}"
+            )
+        if self.background_tokens_per_step < 1:
+            raise ValueError(
+                f"background_tokens_per_step must be >= 1, got {self.background_tokens_per_step}"
+            )
+        if self.reasoning_refresh == "background" and self.execute_action_chunk:
+            raise ValueError(
+                "reasoning_refresh='background' acts on one action group per step (its 7 ids after the "
+                "cached reasoning); it does not combine with execute_action_chunk"
             )
         if self.reasoning_refresh_steps < 1:
             raise ValueError(f"reasoning_refresh_steps must be >= 1, got {self.reasoning_refresh_steps}")

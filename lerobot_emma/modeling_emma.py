@@ -3,18 +3,13 @@
 Training: cross-entropy on the target tokens that `processor_emma.EmmaPackInputsStep` appended to the
 prompt (reasoning + action ids + EOS); the action-token part and the reasoning part are reported apart.
 
-Inference (`select_action`): greedy generation of the reasoning and actions; the first action group is
-read from the generated ids. When the output has no readable action group (an untrained model writes
-anything), the actions are decoded again, restricted to the 256 action ids, after the forced prefix
-`POLICIES:\\n` (Emma-X) / `ACTION: ` (ECoT) that follows the prompt. The control loop therefore always
-gets a (B, 7) normalised action in [-1, 1], whatever the model writes.
-
-Reasoning reuse (`reasoning_refresh` other than `every_step`): each batch row (one env of a vectorised
-env) keeps the prefix of its last full generation: the high-level part, or with `reuse_scope=all_reasoning`
-everything before the first action id. Between refreshes the prompt + that prefix is prefilled and only the
-rest is generated: MOVEMENT + POLICIES, or just the 7 action ids (constrained, as the baseline). The
-prefill is not shared across steps (no KV cache kept between `select_action` calls): the image changes
-every step and sits before the prompt, so every key/value after it changes too. With
+Inference (`select_action`): each row's step is planned by the `reasoning_refresh` mode (`refresh.py`,
+one class per mode): a full greedy generation of the reasoning and actions, or a continuation after the
+reasoning kept from an earlier step, or (`background`) the action ids after the latest complete reasoning
+while the next one is generated in the same forward passes. When an output has no readable action group
+(an untrained model writes anything), the actions are decoded again, restricted to the 256 action ids,
+after the forced prefix `POLICIES:\\n` (Emma-X) / `ACTION: ` (ECoT) that follows the prompt. The control
+loop therefore always gets a (B, 7) normalised action in [-1, 1], whatever the model writes. With
 `execute_action_chunk` the later groups of the POLICIES block are queued per row and executed on the
 following calls before anything is generated again.
 
@@ -31,8 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +46,6 @@ from torch import Tensor, nn
 from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.configuration import OpenVLAConfig
-from lerobot_emma.model.generation import generate_action_ids, greedy_generate
 from lerobot_emma.model.modeling import IGNORE_INDEX, OpenVLAModel
 from lerobot_emma.model_card import build_model_card
 from lerobot_emma.processor_emma import (
@@ -67,23 +60,10 @@ from lerobot_emma.processor_emma import (
     pixel_on_grid,
 )
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
-from lerobot_emma.reasoning.cot import (
-    ParsedReasoning,
-    action_prefix_ids,
-    action_start,
-    bins_to_ids,
-    parse_generated,
-    tag_start,
-)
+from lerobot_emma.reasoning.cot import ParsedReasoning
 from lerobot_emma.reasoning.gripper_conventions import transform_gripper
+from lerobot_emma.refresh import Reasoner, RowState, refresh_mode
 
-ACTION_DIM = 7
-# `reuse_scope=high_level`: the tags that open the regenerated part; everything before the first is reused.
-# (`all_reasoning` reuses everything up to the first action id: `cot.action_start`.)
-REGENERATED_TAGS = {
-    "emma_x": ("MOVEMENT", "POLICIES"),
-    "ecot": ("MOVE REASONING", "GRIPPER POSITION", "ACTION"),
-}
 TINY_SEED = 0  # seed of the tiny backbone's private RNG
 # The Llama decoder's linear layers (only the LLM has modules of these names).
 LLM_LINEAR = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -93,39 +73,6 @@ BACKBONE_KEY = "emma.backbone_config"
 FROZEN_SHA256_KEY = "emma.frozen_sha256"
 MODEL_PREFIX = "model."  # the backbone's tensors in the policy's state dict
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class RowCache:
-    """What one batch row carries between control steps (see the module docstring)."""
-
-    prefix: list[int] = field(default_factory=list)  # generated high-level ids to reuse; [] = refresh
-    age: int = 0  # control steps served since the last full generation
-    lookahead_px: tuple[int, int] | None = None  # its NEXT GRIPPER pixel (224 grid)
-    queue: list[list[int]] = field(default_factory=list)  # action-id groups still to execute
-
-
-def reasoning_prefix(
-    ids: list[int],
-    tokenizer: Any,
-    action_tokenizer: ActionTokenizer,
-    cot_format: str,
-    scope: str = "high_level",
-) -> list[int]:
-    """The generated ids a reuse keeps (`reuse_scope`); [] when there is nothing to keep.
-
-    `high_level`: the ids before the first `REGENERATED_TAGS` tag, cut at the id holding the tag's first
-    character (so an ECoT `▁MO` piece goes to the remainder). `all_reasoning`: the ids before the first
-    action id, the action marker included, so a reuse decodes nothing but action ids. The ids are kept as
-    generated (never re-tokenised), so prompt + prefix is exactly what the model saw.
-    """
-    if cot_format not in REGENERATED_TAGS:
-        return []
-    if scope == "all_reasoning":
-        cut = action_start(ids, tokenizer, action_tokenizer, cot_format)
-    else:
-        cut = tag_start(ids, tokenizer, cot_format, REGENERATED_TAGS[cot_format])
-    return list(ids[:cut]) if cut else []
 
 
 def build_backbone(config: EmmaConfig) -> OpenVLAModel:
@@ -192,8 +139,9 @@ class EmmaPolicy(PreTrainedPolicy):
         self.config = config
         self.last_reasoning: list[ParsedReasoning] = []
         self.last_gripper_px: list[tuple[int, int] | None] = []  # the prompts' current pixel (224 grid)
-        self.last_refreshed: list[bool] = []  # whether the last step regenerated the whole reasoning
-        self._cache: list[RowCache] = []
+        self.last_refreshed: list[bool] = []  # whether the last step's reasoning was generated on its frame
+        self.last_staleness: list[int | None] = []  # how many steps old it was (None: no reasoning)
+        self._rows: list[RowState] = []  # per batch row: kept reasoning, staleness, queue, pending answer
         if not defer_backbone:
             self._set_backbone(build_backbone(config))
 
@@ -228,19 +176,24 @@ class EmmaPolicy(PreTrainedPolicy):
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self) -> None:
-        """Start of an episode: forget every row's cached reasoning, queued actions and last reasoning."""
+        """Start of an episode: forget every row's cached and pending reasoning, queued actions and last
+        reasoning."""
         self.last_reasoning = []
         self.last_gripper_px = []
         self.last_refreshed = []
-        self._cache = []
+        self.last_staleness = []
+        self._rows = []
 
     @property
     def last_info(self) -> dict[str, list[Any]]:
         """The last step per row as plain values, for an env's `info`, a log line or JSON: the parsed
-        reasoning, whether it was regenerated in full, and the current gripper pixel of the prompt."""
+        reasoning, whether it was generated on this step's frame, how many steps old it is (`staleness`),
+        how many background answers were dropped unparsed, and the current gripper pixel of the prompt."""
         return {
             "reasoning": [asdict(parsed) for parsed in self.last_reasoning],
             "refreshed": list(self.last_refreshed),
+            "staleness": list(self.last_staleness),
+            "dropped_reasoning": [row.dropped for row in self._rows],
             "gripper_px": list(self.last_gripper_px),
         }
 
@@ -439,14 +392,14 @@ class EmmaPolicy(PreTrainedPolicy):
         if not self.config.execute_action_chunk:
             return self.predict_action_chunk(batch)[:, 0]
         self._observe(batch)
-        empty = [b for b, row in enumerate(self._cache) if not row.queue]
-        for b, row in enumerate(self._cache):
-            if b not in empty:
-                row.age += 1  # a queued action is a control step of the cached reasoning
+        empty = [b for b, row in enumerate(self._rows) if not row.queue]
+        for b, row in enumerate(self._rows):
+            if row.queue:  # a queued group of the cached reasoning
+                self.last_staleness[b] = row.age
         if empty:
             for b, groups in zip(empty, self._plan(batch, empty), strict=True):
-                self._cache[b].queue = groups
-        ids = torch.as_tensor([row.queue.pop(0) for row in self._cache])
+                self._rows[b].queue = groups
+        ids = torch.as_tensor([row.queue.pop(0) for row in self._rows])
         return self._decode(ids)
 
     @torch.no_grad()
@@ -457,149 +410,46 @@ class EmmaPolicy(PreTrainedPolicy):
         rows repeated on their last group. Does not touch the `select_action` queue.
         """
         self._observe(batch)
-        plans = self._plan(batch, list(range(len(self._cache))))
+        plans = self._plan(batch, list(range(len(self._rows))))
         k = max(len(groups) for groups in plans)
         ids = torch.as_tensor([groups + groups[-1:] * (k - len(groups)) for groups in plans])
         return self._decode(ids)
 
     def _observe(self, batch: dict[str, Any]) -> None:
-        """Each row's current gripper pixel; one cache entry per row (a new batch size means new envs, so
-        nothing is carried over)."""
+        """A control step starts: each row's current gripper pixel; one state per row (a new batch size
+        means new envs, so nothing is carried over)."""
         batch_size = len(batch[PROMPT_LENGTH])
         self.last_gripper_px = _current_pixels(batch, batch_size)
         self.last_refreshed = [False] * batch_size
-        if len(self._cache) != batch_size:
-            self._cache = [RowCache() for _ in range(batch_size)]
+        self.last_staleness = [None] * batch_size
+        if len(self._rows) != batch_size:
+            self._rows = [RowState() for _ in range(batch_size)]
             self.last_reasoning = [ParsedReasoning() for _ in range(batch_size)]
+        for row in self._rows:
+            row.tick()
 
     def _plan(self, batch: dict[str, Any], rows: list[int]) -> list[list[list[int]]]:
         """Per row of `rows`: the action-id groups to execute (>= 1; only the first unless chunking)."""
-        pixel_values = batch[PIXEL_VALUES][rows]
         prompts = [batch[INPUT_IDS][b][: int(batch[PROMPT_LENGTH][b])] for b in rows]
-        if self.config.cot_format == "openvla":
-            ids = generate_action_ids(self.model, pixel_values, prompts, self.action_tokenizer, ACTION_DIM)
-            for b in rows:
-                self.last_reasoning[b] = ParsedReasoning(complete=True)
-            return [[row] for row in ids.tolist()]
-        refresh = [self._needs_refresh(self._cache[b], self.last_gripper_px[b]) for b in rows]
-        prefixes = [[] if fresh else self._cache[b].prefix for b, fresh in zip(rows, refresh, strict=True)]
-        results = self._reason(pixel_values, prompts, prefixes)
-        plans = self._action_groups([parsed for _, parsed in results], pixel_values, prompts)
-        for b, fresh, (ids, parsed) in zip(rows, refresh, results, strict=True):
-            self._update_cache(self._cache[b], fresh, ids, parsed)
-            self.last_reasoning[b], self.last_refreshed[b] = parsed, fresh
-            logger.debug("emma reasoning[%d] (refreshed=%s): %s", b, fresh, parsed)
-        return plans
-
-    def _needs_refresh(self, row: RowCache, current_px: tuple[int, int] | None) -> bool:
-        """Whether this row regenerates its whole reasoning now (`reasoning_refresh`)."""
-        mode = self.config.reasoning_refresh
-        if mode == "every_step" or not row.prefix or row.age >= self.config.reasoning_refresh_steps:
-            return True
-        if mode == "until_segment_end" and current_px is not None and row.lookahead_px is not None:
-            return math.dist(current_px, row.lookahead_px) <= self.config.segment_end_threshold_px
-        return False
-
-    def _update_cache(self, row: RowCache, refreshed: bool, ids: list[int], parsed: ParsedReasoning) -> None:
-        """After a full generation keep its prefix and look-ahead; after a reuse, one step older."""
-        if not refreshed:
-            row.age += 1
-            return
-        reuse = self.config.reasoning_refresh != "every_step"
-        cot_format, scope = self.config.cot_format, self.config.reuse_scope
-        row.prefix = (
-            reasoning_prefix(ids, self.tokenizer, self.action_tokenizer, cot_format, scope) if reuse else []
+        reasoner = Reasoner(self.model, self.tokenizer, self.action_tokenizer, self.config)
+        steps = refresh_mode(self.config).plan(
+            reasoner,
+            [self._rows[b] for b in rows],
+            batch[PIXEL_VALUES][rows],
+            prompts,
+            [self.last_gripper_px[b] for b in rows],
         )
-        row.lookahead_px, row.age = parsed.gripper_next, 1
-
-    def _action_groups(
-        self, parsed: list[ParsedReasoning], pixel_values: Tensor, prompts: list[Tensor]
-    ) -> list[list[list[int]]]:
-        """Parsed bins -> action-id groups; rows without one get the forced-prefix constrained decode."""
-        keep = None if self.config.execute_action_chunk else 1
-        plans = [[bins_to_ids(g, self.action_tokenizer) for g in p.actions[:keep]] for p in parsed]
-        failed = [i for i, groups in enumerate(plans) if not groups]
-        if failed:
-            forced = self._forced_actions(pixel_values[failed], [prompts[i] for i in failed])
-            for i, ids in zip(failed, forced.tolist(), strict=True):
-                plans[i] = [ids]
-        return plans
-
-    def _reason(
-        self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]
-    ) -> list[tuple[list[int], ParsedReasoning]]:
-        """Per row: the generated ids (reused prefix + new) and their parse; never raises on the output.
-
-        Rows with and without a reused prefix are generated apart, because their token budgets differ:
-        `max_new_tokens` bounds the whole reasoning, reused prefix included. A reuse of the whole reasoning
-        that executes one group decodes only its 7 action ids, as the OpenVLA baseline does.
-        """
-        actions_only = self.config.reuse_scope == "all_reasoning" and not self.config.execute_action_chunk
-        results: list[tuple[list[int], ParsedReasoning]] = [([], ParsedReasoning())] * len(prompts)
-        for reuse in (False, True):
-            rows = [i for i, prefix in enumerate(prefixes) if bool(prefix) == reuse]
-            if rows:
-                generate = self._continue_actions if reuse and actions_only else self._continue
-                generated = generate(
-                    pixel_values[rows], [prompts[i] for i in rows], [prefixes[i] for i in rows]
-                )
-                for i, result in zip(rows, generated, strict=True):
-                    results[i] = result
-        return results
-
-    def _continue(
-        self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]
-    ) -> list[tuple[list[int], ParsedReasoning]]:
-        """Greedy continuation of prompt + prefix per row (one batched call), parsed with the prefix."""
-        inputs = _joined(prompts, prefixes)
-        budget = self.model.config.llm_max_length - self.model.num_patches - max(len(i) for i in inputs)
-        wanted = self.config.max_new_tokens - max(len(x) for x in prefixes)
-        out = greedy_generate(self.model, pixel_values, inputs, max(1, min(wanted, budget)))
-        return [
-            self._parsed([*prefix, *seq.tolist()], ended)
-            for prefix, seq, ended in zip(prefixes, out.sequences, out.finished.tolist(), strict=True)
-        ]
-
-    def _continue_actions(
-        self, pixel_values: Tensor, prompts: list[Tensor], prefixes: list[list[int]]
-    ) -> list[tuple[list[int], ParsedReasoning]]:
-        """7 action ids after prompt + a prefix that ends at the action marker (decoding restricted to the
-        action ids), parsed with the prefix as a finished output: the one group wanted is complete."""
-        ids = generate_action_ids(
-            self.model, pixel_values, _joined(prompts, prefixes), self.action_tokenizer, ACTION_DIM
-        )
-        return [
-            self._parsed([*prefix, *row], True) for prefix, row in zip(prefixes, ids.tolist(), strict=True)
-        ]
-
-    def _parsed(self, ids: list[int], ended: bool) -> tuple[list[int], ParsedReasoning]:
-        """The ids and their parse (an EOS is appended when the row ended)."""
-        eos = [self.tokenizer.eos_token_id] if ended else []
-        cfg = self.config
-        parsed = parse_generated(
-            [*ids, *eos], self.tokenizer, self.action_tokenizer, cfg.cot_format, cfg.ablations
-        )
-        return ids, parsed
-
-    def _forced_actions(self, pixel_values: Tensor, prompts: list[Tensor]) -> Tensor:
-        """Constrained action decoding after the prompt + the action marker (`POLICIES:\\n` / `ACTION: `)."""
-        prefix = torch.as_tensor(action_prefix_ids(self.tokenizer, self.config.cot_format))
-        forced = [torch.cat([p.cpu(), prefix]) for p in prompts]
-        return generate_action_ids(self.model, pixel_values, forced, self.action_tokenizer, ACTION_DIM)
+        for b, step in zip(rows, steps, strict=True):
+            self.last_reasoning[b], self.last_refreshed[b] = step.parsed, step.refreshed
+            self.last_staleness[b] = step.staleness
+            logger.debug("emma reasoning[%d] (refreshed=%s): %s", b, step.refreshed, step.parsed)
+        return [step.groups for step in steps]
 
     def _decode(self, ids: Tensor) -> Tensor:
         """Action ids -> bin centres in [-1, 1], float32 on the model's device, the gripper then in the
         env's convention (`gripper_transform`; the postprocessor leaves the gripper as it is)."""
         values = transform_gripper(self.action_tokenizer.decode(ids.cpu()), self.config.gripper_transform)
         return values.to(self.model.device, torch.float32)
-
-
-def _joined(prompts: list[Tensor], prefixes: list[list[int]]) -> list[Tensor]:
-    """Per row: prompt ids + reused prefix ids, on the CPU."""
-    return [
-        torch.cat([p.cpu(), torch.as_tensor(x, dtype=torch.long)])
-        for p, x in zip(prompts, prefixes, strict=True)
-    ]
 
 
 def _current_pixels(batch: dict[str, Any], batch_size: int) -> list[tuple[int, int] | None]:

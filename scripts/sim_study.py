@@ -38,6 +38,7 @@ import os
 import shutil
 import subprocess
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +59,22 @@ IMG = DOC.parent / "img" / "sim_study.png"
 VARIANTS = {
     "openvla": ["--policy.cot_format=openvla"],
     "emma_x": ["--policy.cot_format=emma_x"],
+}
+# inference-time variants: the trained variant whose checkpoint they evaluate, and their lerobot-eval flags
+INFERENCE_VARIANTS = {
+    "emma_x background": (
+        "emma_x",
+        [
+            "--policy.reasoning_refresh=background",
+            "--policy.background_tokens_per_step=8",
+            "--policy.background_first_step=generate",
+        ],
+    ),
+    "emma_x every 5 steps (high level)": ("emma_x", ["--policy.reasoning_refresh=every_n_steps"]),
+    "emma_x every 5 steps (all reasoning)": (
+        "emma_x",
+        ["--policy.reasoning_refresh=every_n_steps", "--policy.reuse_scope=all_reasoning"],
+    ),
 }
 ABLATIONS = {
     "emma_x w/o motion plan": ["--policy.cot_format=emma_x", "--policy.without_motion_plan=true"],
@@ -298,8 +315,11 @@ class Study:
 
     # ------------------------------------------------------------------------------ 5. eval
 
-    def evaluate(self, variant: str, layout_ids: list[int]) -> dict:
-        """`lerobot-eval` on `layout_ids` (one call per consecutive run); per-layout success and timing."""
+    def evaluate(
+        self, variant: str, layout_ids: list[int], weights: str | None = None, flags: list[str] | None = None
+    ) -> dict:
+        """`lerobot-eval` on `layout_ids` (one call per consecutive run); per-layout success and timing.
+        `weights`: the variant whose checkpoint is evaluated (default: `variant`), with `flags` added."""
         folder = self.out / "eval" / slug(variant) / layouts_label(layout_ids).replace(",", "_")
         successes: dict[int, bool] = {}
         seconds = 0.0
@@ -312,7 +332,7 @@ class Study:
                 self.run(
                     [
                         self.bin("lerobot-eval"),
-                        f"--policy.path={self.checkpoint(variant)}",
+                        f"--policy.path={self.checkpoint(weights or variant)}",
                         f"--policy.device={self.args.device}",
                         "--env.type=simpler_bridge",
                         f"--env.task={self.args.task}",
@@ -322,6 +342,7 @@ class Study:
                         f"--seed={first}",
                         f"--output_dir={part}",
                         *self.eval_overrides(),
+                        *(flags or []),
                     ],
                     self.out / "logs" / f"eval_{slug(variant)}_{first}_{count}.log",
                 )
@@ -521,12 +542,14 @@ def main() -> int:
         return 1
     study = Study(args)
     variants = {**VARIANTS, **(ABLATIONS if args.ablations else {})}
+    inference = dict(INFERENCE_VARIANTS)
     if args.variants:
         wanted = [v.strip() for v in args.variants.split(",")]
-        unknown = [v for v in wanted if v not in variants]
+        unknown = [v for v in wanted if v not in variants and v not in inference]
         if unknown:
-            raise SystemExit(f"unknown variants {unknown}; choose from {list(variants)}")
-        variants = {v: variants[v] for v in wanted}
+            raise SystemExit(f"unknown variants {unknown}; choose from {[*variants, *inference]}")
+        inference = {v: inference[v] for v in wanted if v in inference}
+        variants = {v: variants[v] for v in wanted if v in variants}
     train_ids, held_out = layouts(args.train_layouts), layouts(args.eval_layouts)
     layout_sets = {"train": train_ids, **({"held-out": held_out} if held_out else {})}
 
@@ -541,6 +564,11 @@ def main() -> int:
         for set_name, ids in layout_sets.items():
             result = study.evaluate(variant, ids)
             rows.append({"variant": variant, "layouts": set_name, "train_s": train_s, **loop, **result})
+    for variant, (weights, flags) in inference.items():
+        study.train(weights, VARIANTS[weights])  # kept when it exists
+        for set_name, ids in layout_sets.items():
+            result = study.evaluate(variant, ids, weights, flags)
+            rows.append({"variant": variant, "layouts": set_name, "weights": weights, **result})
     summary = {"args": vars(args), "rows": rows}
     (study.out / "study.json").write_text(json.dumps(summary, indent=2, default=str))
     publish(table(args, rows, layout_sets), "sim_study", record=args.record)
@@ -595,6 +623,16 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         for row in rows
         if row["layouts"] == "train" and "first_miss" in row
     }
+    reused = {row["variant"]: row["weights"] for row in rows if "weights" in row}
+    if reused:
+        lines += [
+            "",
+            "Evaluated on another variant's weights (inference settings only, so no training or open-loop "
+            "columns): "
+            + "; ".join(
+                f"{v}: {w}'s checkpoint with {' '.join(INFERENCE_VARIANTS[v][1])}" for v, w in reused.items()
+            ),
+        ]
     lines += [
         "",
         "Failed training layouts: " + "; ".join(f"{v}: {ids or 'none'}" for v, ids in failed.items()),
@@ -613,7 +651,7 @@ def chart(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [f"{r['variant']}\n({r['layouts']})" for r in rows]
+    labels = [f"{textwrap.fill(r['variant'], 16)}\n({r['layouts']})" for r in rows]
     rates = [100 * sum(r["successes"].values()) / len(r["successes"]) for r in rows]
     colours = ["#999999" if "expert" in r["variant"] else "#3b75af" for r in rows]
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))

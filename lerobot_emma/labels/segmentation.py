@@ -14,8 +14,9 @@ A segment ends wherever the (noise-filled) cluster label or the binarised grippe
 combines them as `label * 100 + first frame of the gripper run`, which differs from this only when both
 change at once across a gripper run of 100+ frames.)
 
-HDBSCAN runs on a precomputed distance matrix with the `hdbscan` package's compiled stages, and
-`min_samples` counts the point itself as in scikit-learn, which the release used.
+HDBSCAN runs on a precomputed distance matrix with the `hdbscan` package's compiled tree stages on a
+spanning tree built as scikit-learn builds it, and `min_samples` counts the point itself as in
+scikit-learn, which the release used.
 """
 
 from __future__ import annotations
@@ -117,19 +118,33 @@ def pose_distance_matrix(states: np.ndarray, frames: np.ndarray, config: Segment
 def cluster_labels(distance: np.ndarray, config: SegmentationConfig) -> np.ndarray:
     """HDBSCAN labels (noise = -1) with scikit-learn's semantics, for a precomputed distance matrix.
 
-    Runs the `hdbscan` package's compiled stages directly (mutual reachability -> Prim MST -> single linkage
-    -> condensed tree -> excess-of-mass selection): for ~40 points its front-end input checks cost more
-    than the clustering itself. Labels equal `sklearn.cluster.HDBSCAN(metric="precomputed")` (tested).
+    Runs the stages directly (mutual reachability -> Prim tree, `prim_chain` -> the `hdbscan` package's
+    single linkage -> condensed tree -> excess-of-mass selection): for ~40 points a front-end's input
+    checks cost more than the clustering itself. Labels equal `sklearn.cluster.HDBSCAN(metric="precomputed")`,
+    distance ties included (tested).
     """
     min_samples = min(config.min_samples or config.min_cluster_size, len(distance))
     # core distance = distance to the min_samples-th nearest point, counting the point itself
     core = np.partition(distance, min_samples - 1, axis=1)[:, min_samples - 1]
     reachability = np.maximum(distance, np.maximum(core[:, None], core[None, :]))
-    tree = mst_linkage_core(reachability)
+    tree = prim_chain(reachability)
     tree = tree[np.argsort(tree.T[2])]
     condensed = condense_tree(label(tree), config.min_cluster_size)
     labels, _, _ = get_clusters(condensed, compute_stability(condensed), "eom", False)
     return labels
+
+
+def prim_chain(reachability: np.ndarray) -> np.ndarray:
+    """(T-1, 3) Prim's spanning tree as rows (previous node, new node, distance), scikit-learn's way.
+
+    scikit-learn's HDBSCAN, which the release used, records each node Prim adds as joined to the node added
+    just before it, with its true distance to the tree. The weights, and so the hierarchy, are Prim's; where
+    distances tie, this record decides which ties merge first. The `hdbscan` package's Prim adds the nodes
+    in the same order (same scan, same strict tie rule) but records the true edge, so its rows are rewired.
+    """
+    tree = mst_linkage_core(reachability)  # rows in the order Prim adds the nodes, from node 0
+    tree[1:, 0] = tree[:-1, 1]
+    return tree
 
 
 def fill_noise(labels: np.ndarray, leading: Literal["first_cluster", "zero"]) -> np.ndarray:

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from transformers import DynamicCache
 
-from lerobot_emma.model.modeling import OpenVLAModel
+from lerobot_emma.model.modeling import MultimodalInputs, OpenVLAModel
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 
 Prompt = Sequence[int] | torch.Tensor
@@ -45,7 +46,7 @@ def left_pad(prompts: Sequence[Prompt], pad_token_id: int) -> tuple[torch.Tensor
     return input_ids, attention_mask
 
 
-def _logit_bias(
+def logit_bias(
     allowed_token_ids: Sequence[int] | torch.Tensor, vocab: int, device: torch.device
 ) -> torch.Tensor:
     """[V] float: 0 for allowed ids, -inf for every other id."""
@@ -55,6 +56,28 @@ def _logit_bias(
     bias = torch.full((vocab,), float("-inf"), device=device)
     bias[allowed] = 0.0
     return bias
+
+
+def prefill(
+    model: OpenVLAModel,
+    input_ids: torch.Tensor,
+    pixel_values: torch.Tensor,
+    attention_mask: torch.Tensor,
+    logits_to_keep: int | torch.Tensor,
+) -> tuple[MultimodalInputs, DynamicCache, Any]:
+    """The first, multimodal forward of a generation: image + prompt embeddings into a fresh KV cache;
+    logits only at `logits_to_keep` (the last n positions, or these columns)."""
+    cache = DynamicCache()
+    inputs = model.embed_inputs(input_ids, pixel_values, attention_mask)
+    out = model.language_model(
+        inputs_embeds=inputs.inputs_embeds,
+        attention_mask=inputs.attention_mask,
+        position_ids=inputs.position_ids,
+        past_key_values=cache,
+        use_cache=True,
+        logits_to_keep=logits_to_keep,
+    )
+    return inputs, cache, out
 
 
 @torch.inference_mode()
@@ -85,18 +108,9 @@ def greedy_generate(
             f"prompt + image + new tokens = {total} exceeds llm_max_length {model.config.llm_max_length}"
         )
 
-    cache = DynamicCache()
-    inputs = model.embed_inputs(input_ids, pixel_values, attention_mask)
-    out = model.language_model(
-        inputs_embeds=inputs.inputs_embeds,
-        attention_mask=inputs.attention_mask,
-        position_ids=inputs.position_ids,
-        past_key_values=cache,
-        use_cache=True,
-        logits_to_keep=1,
-    )
+    inputs, cache, out = prefill(model, input_ids, pixel_values, attention_mask, logits_to_keep=1)
     logits = out.logits[:, -1].float()  # [B, V]
-    bias = None if allowed_token_ids is None else _logit_bias(allowed_token_ids, logits.shape[-1], device)
+    bias = None if allowed_token_ids is None else logit_bias(allowed_token_ids, logits.shape[-1], device)
     mask, positions = inputs.attention_mask, inputs.position_ids[:, -1:]
     finished = torch.zeros(len(prompts), dtype=torch.bool, device=device)
     steps: list[torch.Tensor] = []

@@ -39,9 +39,8 @@ class RolloutTrace:
     frames: list[np.ndarray] = field(default_factory=list)
     reasoning: list[ParsedReasoning | None] = field(default_factory=list)
     gripper_px: list[np.ndarray] = field(default_factory=list)  # image fractions the prompt used, NaN = none
-    refreshed: list[bool | None] = field(
-        default_factory=list
-    )  # reasoning regenerated in full (None: unknown)
+    refreshed: list[bool | None] = field(default_factory=list)  # generated on this frame (None: unknown)
+    staleness: list[int | None] = field(default_factory=list)  # steps since its frame (None: unknown)
 
     def on_render(self, env: Any) -> None:
         """`render_callback`: the first sub-env's frame."""
@@ -54,6 +53,7 @@ class RolloutTrace:
         pixels = getattr(policy, "last_gripper_px", None) or [None]
         self.gripper_px.append(NO_PIXEL if pixels[0] is None else np.asarray(pixels[0], float) / EMMA_GRID)
         self.refreshed.append((getattr(policy, "last_refreshed", None) or [None])[0])
+        self.staleness.append((getattr(policy, "last_staleness", None) or [None])[0])
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,7 @@ class RolloutStep:
     action: np.ndarray  # (7,) as sent to the env
     gripper_px: np.ndarray  # (2,) image fractions of the current gripper, NaN = unknown
     refreshed: bool | None = None  # the reasoning was regenerated this step (False: reused), None = unknown
+    staleness: int | None = None  # steps since the frame the reasoning was generated on, None = unknown
 
 
 def lookahead_fraction(reasoning: ParsedReasoning | None) -> np.ndarray:
@@ -86,10 +87,16 @@ def step_caption(step: RolloutStep, task: str) -> list[str]:
         f"Action: {action}",
     ]
     if step.refreshed is not None and (said.subtask or said.plan):
-        parts.append("Reasoning: " + ("regenerated" if step.refreshed else "reused from an earlier step"))
+        parts.append("Reasoning: " + ("regenerated" if step.refreshed else _reused(step.staleness)))
     if not said.complete and said.problems:
         parts.append("Unparsed: " + "; ".join(said.problems[:2]))
     return parts
+
+
+def _reused(staleness: int | None) -> str:
+    if staleness is None:
+        return "reused from an earlier step"
+    return f"from {staleness} step{'s' if staleness != 1 else ''} ago"
 
 
 def render_rollout(steps: list[RolloutStep], task: str, success: bool, size: int = 384) -> list[Image.Image]:
@@ -119,7 +126,14 @@ def trace_steps(trace: RolloutTrace, data: dict[str, Any]) -> list[RolloutStep]:
     done = data["done"][0].numpy()
     n_steps = int(np.argmax(done)) + 1 if done.any() else len(actions)
     return [
-        RolloutStep(trace.frames[t], trace.reasoning[t], actions[t], trace.gripper_px[t], trace.refreshed[t])
+        RolloutStep(
+            trace.frames[t],
+            trace.reasoning[t],
+            actions[t],
+            trace.gripper_px[t],
+            trace.refreshed[t],
+            trace.staleness[t],
+        )
         for t in range(n_steps)
     ]
 
@@ -178,6 +192,7 @@ def write_rollout(
         "video": video.name,
         "reasoning": [reasoning_record(s.reasoning) for s in steps],
         "refreshed": [s.refreshed for s in steps],
+        "staleness": [s.staleness for s in steps],
         "actions": [s.action.round(5).tolist() for s in steps],
     }
 

@@ -88,3 +88,18 @@ def test_emma_viz_rollout_draws_every_step(tiny_checkpoint: Path, shared_dir: Pa
     with av.open(str(output / episode["video"])) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     assert len(frames) == EVAL_STEPS and frames[0].shape[1] == 256
+
+
+def test_lerobot_eval_with_background_reasoning_on_a_batch_of_two(
+    tiny_checkpoint: Path, shared_dir: Path, tmp_path: Path
+):
+    """`--policy.reasoning_refresh=background` through `lerobot-eval`, two envs at once, long enough for
+    the random-weight answers (32 ids, 8 a step) to end, be dropped and start again."""
+    output = tmp_path / "eval"
+    flags = [f"--policy.path={tiny_checkpoint}", *EVAL_FLAGS[:-2], f"--output_dir={output}"]
+    flags += ["--env.episode_length=6", "--eval.n_episodes=2", "--eval.batch_size=2"]
+    flags += ["--eval.use_async_envs=false", "--policy.reasoning_refresh=background"]
+    flags.append("--policy.background_tokens_per_step=8")
+    run_module("lerobot.scripts.lerobot_eval", flags, shared_dir, tmp_path)
+    info = json.loads((output / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2

@@ -27,7 +27,7 @@ FLAGS = [
     "--max-new-tokens=16",
     "--eval-batch-size=1",
     "--ablations",
-    "--variants=openvla,emma_x,emma_x w/o motion plan",
+    "--variants=openvla,emma_x,emma_x w/o motion plan,emma_x background",
 ]
 
 
@@ -54,7 +54,14 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     rows = {(row["variant"], row["layouts"]): row for row in study["rows"]}
     assert set(rows) == {
         (variant, layouts)
-        for variant in ("expert", "expert, MIN_MAX + 256-bin tokens", "emma_x", "openvla", ABLATION)
+        for variant in (
+            "expert",
+            "expert, MIN_MAX + 256-bin tokens",
+            "emma_x",
+            "openvla",
+            ABLATION,
+            "emma_x background",
+        )
         for layouts in ("train", "held-out")
     }
     assert rows["expert", "train"]["successes"] == {"0": False}  # 3 steps are too few, even for the expert
@@ -85,8 +92,11 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
     assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
     assert "| emma_x | held-out | 0/1 (0%) |" in log
+    background = rows["emma_x background", "train"]  # emma_x's weights, evaluated with the flag
+    assert background["weights"] == "emma_x" and set(background["successes"]) == {"0"}
+    assert "action_accuracy" not in background and "emma_x's checkpoint with" in log
 
     rerun = _study(out, shared_dir)
     assert "[demos]" in rerun and "exists: kept" in rerun
-    assert rerun.count("checkpoint exists: kept") == 3
+    assert rerun.count("checkpoint exists: kept") == 4  # the background row's emma_x once more
     assert "lerobot-eval on layouts" not in rerun

@@ -116,6 +116,16 @@ def test_hdbscan_stages_match_scikit_learn(trajectory):
         np.testing.assert_array_equal(cluster_labels(distance, config), expected)
 
 
+def test_hdbscan_breaks_distance_ties_as_scikit_learn():
+    # 7 points on a line: the second point at 3 reaches both groups at the same mutual reachability;
+    # scikit-learn's Prim record puts it in the right-hand cluster, the true Prim edge leaves it noise.
+    points = np.array([0, 0, 3, 3, 6, 6, 7], dtype=float)
+    distance = np.abs(points[:, None] - points[None, :])
+    expected = HDBSCAN(min_cluster_size=3, metric="precomputed").fit_predict(distance.copy())
+    assert expected.tolist() == [0, 0, 0, 1, 1, 1, 1]
+    np.testing.assert_array_equal(cluster_labels(distance, PAPER), expected)
+
+
 def test_short_trajectories_are_one_segment():
     states = np.array([[0, 0, 0, 0, 0, 0, 1], [1, 1, 1, 0, 0, 0, 0]], dtype=np.float32)
     assert segment_trajectory(states, states, PAPER).tolist() == [0, 0]

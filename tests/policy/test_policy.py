@@ -11,7 +11,7 @@ from lerobot.policies.factory import get_policy_class
 from lerobot.processor import PolicyProcessorPipeline
 from policy_fixtures import raw_batch
 
-from lerobot_emma import modeling_emma, schema
+from lerobot_emma import refresh, schema
 from lerobot_emma.model.generation import GenerationOutput
 from lerobot_emma.modeling_emma import EmmaPolicy
 from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
@@ -130,7 +130,7 @@ def test_a_well_formed_generation_is_parsed_and_its_actions_executed(make_tiny, 
         )
     ]
     fake = GenerationOutput(targets, torch.ones(len(INDICES), dtype=torch.bool))
-    monkeypatch.setattr(modeling_emma, "greedy_generate", lambda *args, **kwargs: fake)
+    monkeypatch.setattr(refresh, "greedy_generate", lambda *args, **kwargs: fake)
     with torch.inference_mode():
         normalised = policy.select_action(batch)
     assert all(r.complete for r in policy.last_reasoning), [r.problems for r in policy.last_reasoning]

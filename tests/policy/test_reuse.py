@@ -12,13 +12,14 @@ import pytest
 import torch
 from policy_fixtures import raw_batch
 
-from lerobot_emma import modeling_emma, schema
+from lerobot_emma import refresh, schema
 from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.generation import GenerationOutput
-from lerobot_emma.modeling_emma import EmmaPolicy, reasoning_prefix
+from lerobot_emma.modeling_emma import EmmaPolicy
 from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import CotFields, bins_to_ids, build_target
+from lerobot_emma.refresh import reasoning_prefix
 
 INDICES = [0, 3, 7, 12]
 ALL_MODES = ["every_step", "every_n_steps", "until_segment_end"]
@@ -75,9 +76,9 @@ def _target_rows(batch: dict) -> tuple[list[list[int]], list[list[int]]]:
 def _scripted(monkeypatch, rows: list[list[int]], actions: bool = False) -> ScriptedGeneration:
     """Script `greedy_generate` (and with `actions` the constrained `generate_action_ids` too)."""
     fake = ScriptedGeneration(rows)
-    monkeypatch.setattr(modeling_emma, "greedy_generate", fake)
+    monkeypatch.setattr(refresh, "greedy_generate", fake)
     if actions:
-        monkeypatch.setattr(modeling_emma, "generate_action_ids", fake.actions)
+        monkeypatch.setattr(refresh, "generate_action_ids", fake.actions)
     return fake
 
 
@@ -133,7 +134,7 @@ def test_all_reasoning_scope_decodes_only_the_action_ids(make_tiny, emma_dataset
         greedy.append([torch.as_tensor(p).tolist() for p in inputs])
         return fake(model, pixel_values, inputs, *args, **kwargs)
 
-    monkeypatch.setattr(modeling_emma, "greedy_generate", free)
+    monkeypatch.setattr(refresh, "greedy_generate", free)
     for _ in range(3):
         actions = _step(policy, batch)
         assert (actions - batch["action"]).abs().max() <= 2 / 255
@@ -181,7 +182,7 @@ def test_until_segment_end_refreshes_when_the_lookahead_is_reached(make_tiny, em
         batch[schema.GRIPPER_PX] = current
         _step(policy, batch)
     assert [_is_full(call, prompts) for call in fake.calls] == [True, False, True, False]
-    assert policy._cache[0].lookahead_px == (56, 56)
+    assert policy._rows[0].lookahead_px == (56, 56)
 
     del batch[schema.GRIPPER_PX]  # no current pixel: the N-step rule (4) alone
     for _ in range(5):
@@ -211,7 +212,7 @@ def test_reset_clears_the_cache(make_tiny, emma_dataset, monkeypatch):
     _step(policy, batch)
     _step(policy, batch)
     policy.reset()
-    assert policy.last_reasoning == [] and policy._cache == []
+    assert policy.last_reasoning == [] and policy._rows == []
     _step(policy, batch)
     assert [_is_full(call, prompts) for call in fake.calls] == [True, False, True]
 

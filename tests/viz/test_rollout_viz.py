@@ -68,6 +68,7 @@ class ScriptedPolicy(torch.nn.Module):
         self.last_reasoning: list[ParsedReasoning] = []
         self.last_gripper_px: list[tuple[int, int] | None] = []
         self.last_refreshed: list[bool] = []
+        self.last_staleness: list[int] = []
 
     def reset(self) -> None:
         self.calls = 0
@@ -84,6 +85,7 @@ class ScriptedPolicy(torch.nn.Module):
         ]
         self.last_gripper_px = [(28, 168)]
         self.last_refreshed = [self.calls % 2 == 0]  # regenerated every other step
+        self.last_staleness = [self.calls % 2]
         self.calls += 1
         return torch.full((1, 7), 0.25)
 
@@ -121,7 +123,8 @@ def test_rollout_frames_show_what_the_policy_said(tmp_path: Path):
     assert record["success"] and record["steps"] == STEPS
     assert record["reasoning"][2]["gripper_next"] == (112, 112)
     assert record["refreshed"] == [True, False, True, False]
-    assert "Reasoning: reused from an earlier step" in step_caption(steps[1], task)
+    assert record["staleness"] == [0, 1, 0, 1]
+    assert "Reasoning: from 1 step ago" in step_caption(steps[1], task)
     assert "Reasoning: regenerated" in step_caption(steps[2], task)
     with av.open(str(tmp_path / "rollout_episode0.mp4")) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
