@@ -26,9 +26,9 @@ from lerobot_emma.model.generation import Prompt, left_pad, logit_bias, prefill
 from lerobot_emma.model.modeling import OpenVLAModel
 
 
-@dataclass
+@dataclass(eq=False)
 class Stream:
-    """One greedy generation kept across calls (see the module docstring)."""
+    """One greedy generation kept across calls (see the module docstring); compared by identity."""
 
     layers: list[tuple[torch.Tensor, torch.Tensor]]  # per decoder layer: keys, values [1, heads, T, dim]
     next_logits: torch.Tensor  # [V] float32: the logits of the next token
@@ -127,15 +127,15 @@ def advance(model: OpenVLAModel, streams: Sequence[Stream], tokens: int | Sequen
     counts = [tokens] * len(streams) if isinstance(tokens, int) else list(tokens)
     if len(counts) != len(streams):
         raise ValueError(f"{len(counts)} token counts for {len(streams)} streams")
-    quota = {id(s): n for s, n in zip(streams, counts, strict=True)}
+    quota = dict(zip(streams, counts, strict=True))
     batch: _Batch | None = None
     passes = 0
     while True:
         fed = []
         for stream in streams:
-            if not stream.done and quota[id(stream)] > 0:
+            if not stream.done and quota[stream] > 0:
                 token = stream.pick()
-                quota[id(stream)] -= 1
+                quota[stream] -= 1
                 if not stream.done:
                     fed.append((stream, token))
         if not fed:
