@@ -73,11 +73,12 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
     ),
     ECOT_VISIBLE_OBJECTS: (
         {"dtype": "string", "shape": (1,), "names": None},
-        "ECoT VISIBLE OBJECTS: `name [x0, y0, x1, y1], ...` on the 256-px image_0 (empty: no boxes)",
+        "ECoT VISIBLE OBJECTS: `name [x0, y0, x1, y1], ...` on the 256-px image_0: simulator boxes or "
+        "OWLv2 detections of the instruction's objects (empty: no boxes)",
     ),
     ECOT_MOVE_REASON: (
         {"dtype": "string", "shape": (1,), "names": None},
-        "ECoT MOVE REASONING: why this move (empty until an annotator writes it)",
+        "ECoT MOVE REASONING: why this move (empty unless the annotator was asked, `move_reasoning`)",
     ),
     ECOT_MOVE: (
         {"dtype": "string", "shape": (1,), "names": None},

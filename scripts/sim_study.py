@@ -1,7 +1,9 @@
 """The closed-loop study in the Bridge sim: expert demos -> `lerobot-train` per CoT format -> `lerobot-eval`.
 
     python scripts/sim_study.py                                   # = make sim-study (CPU, tiny backbone)
+    python scripts/sim_study.py --ecot                            # + the ECoT baseline
     python scripts/sim_study.py --ablations                       # + the paper's three ablations
+    python scripts/sim_study.py --refresh-variants                # + Emma-X with cheaper reasoning refreshes
     python scripts/sim_study.py --train-layouts 0-17 --eval-layouts 18-23
     python scripts/sim_study.py --backbone openvla/openvla-7b --lora-rank 32 --device cuda \\
         --dtype bfloat16 --batch-size 16 --lr 5e-4 --steps 10000     # a GPU run (not run on CPU machines)
@@ -18,8 +20,10 @@ Stages, each a real command run as a user would, each skipped when its output ex
    processors' action scaling (`--action-normalization`) and the 256-bin action tokens (what a perfect
    policy could do).
 3. `lerobot-train` per variant (same data, seed, steps and schedule): `emma_x`, `openvla` (actions only,
-   the baseline) and, with `--ablations`, `emma_x` without the motion plan / the look-ahead gripper / the
-   grounded reasoning.
+   the baseline), with `--ecot` the ECoT baseline (`--policy.cot_format=ecot`) and, with `--ablations`,
+   `emma_x` without the motion plan / the look-ahead gripper / the grounded reasoning. With
+   `--refresh-variants`, Emma-X's checkpoint is also evaluated with the cheaper reasoning refresh modes
+   (`INFERENCE_VARIANTS`, no training of their own).
 4. Open loop on the training frames: action-token accuracy (teacher forcing), and how often the
    generated text parses completely (greedy generation on a sample of frames).
 5. `lerobot-eval --env.type=simpler_bridge` per variant on the training layouts, and on `--eval-layouts`.
@@ -76,6 +80,8 @@ INFERENCE_VARIANTS = {
         ["--policy.reasoning_refresh=every_n_steps", "--policy.reuse_scope=all_reasoning"],
     ),
 }
+# ECoT (Zawalski et al. 2024), the paper's main comparison; its MOVE REASONING is the heuristic annotator's
+ECOT = {"ecot": ["--policy.cot_format=ecot"]}
 ABLATIONS = {
     "emma_x w/o motion plan": ["--policy.cot_format=emma_x", "--policy.without_motion_plan=true"],
     "emma_x w/o look-ahead gripper": [
@@ -194,6 +200,7 @@ class Study:
             f"--dataset.repo_id={REPO_ID}",
             "--dataset.use_videos=false",
             "--dataset.resume=true",
+            "--dataset.annotator.move_reasoning=true",  # ECoT's MOVE REASONING, for the ecot variant
         ]
 
     # ---------------------------------------------------------------------------- 3. training
@@ -500,7 +507,13 @@ def main() -> int:
         help="the demos' frames: the kept actions replayed as a policy on the action-token grid sends "
         "them (so exact predictions reproduce a demo closed loop), or as recorded",
     )
+    add("--ecot", action="store_true", help="also train the ECoT baseline (not in the default study: time)")
     add("--ablations", action="store_true", help="also train the paper's three Emma-X ablations")
+    add(
+        "--refresh-variants",
+        action="store_true",
+        help="also evaluate the Emma-X checkpoint with the cheaper reasoning refresh modes (about 16 min)",
+    )
     add("--variants", default="", help="comma-separated subset of the variants to run (default: all)")
     add("--steps", type=int, default=5000, help="lerobot-train steps per variant")
     add("--batch-size", type=int, default=8)
@@ -515,7 +528,7 @@ def main() -> int:
     add("--num-workers", type=int, default=0, help="lerobot-train data workers (0: 2-core machines)")
     add("--seed", type=int, default=1000)
     add("--backbone", default="tiny", help="tiny, or a checkpoint such as openvla/openvla-7b")
-    add("--tiny-layers", type=int, default=4, help="decoder layers of the tiny backbone (ignored otherwise)")
+    add("--tiny-layers", type=int, default=8, help="decoder layers of the tiny backbone (ignored otherwise)")
     add("--lora-rank", type=int, default=0, help="internal LoRA rank (OpenVLA: 32); 0 = full fine-tuning")
     add("--device", default="cpu")
     add("--dtype", default="float32")
@@ -541,8 +554,8 @@ def main() -> int:
         print(f"sim_study: {error}", file=sys.stderr)
         return 1
     study = Study(args)
-    variants = {**VARIANTS, **(ABLATIONS if args.ablations else {})}
-    inference = dict(INFERENCE_VARIANTS)
+    variants = {**VARIANTS, **(ECOT if args.ecot else {}), **(ABLATIONS if args.ablations else {})}
+    inference = dict(INFERENCE_VARIANTS if args.refresh_variants or args.variants else {})
     if args.variants:
         wanted = [v.strip() for v in args.variants.split(",")]
         unknown = [v for v in wanted if v not in variants and v not in inference]

@@ -1,5 +1,6 @@
 """Grounded subtask + reason annotation per segment (Emma-X §3.2): a VLM (OpenAI-compatible server or
-Gemini) prompted with the paper's text and key frames, or an offline heuristic from gripper events."""
+Gemini) prompted with the paper's text and key frames, or an offline heuristic from gripper events; and,
+with `AnnotatorConfig.move_reasoning`, ECoT's move reason per frame (`move_reasons`)."""
 
 from lerobot_emma.annotate.config import AnnotationRequest, AnnotationResult, AnnotatorConfig
 from lerobot_emma.annotate.heuristic import TaskObjects, heuristic_annotation, task_objects

@@ -1,7 +1,8 @@
 """SQLite cache of validated answers, so a rerun never asks the VLM again for an episode it answered.
 
 Rows are keyed by (episode key, prompt digest over text and images, backend, model) and hold only the
-validated subtasks and reasons; failures and API keys are never stored.
+validated answer (e.g. subtasks and reasons, or move reasons); failures and API keys are never stored.
+Caches written before the `answers` table (subtasks and reasons in an `annotations` table) are read too.
 """
 
 from __future__ import annotations
@@ -12,19 +13,22 @@ import threading
 from pathlib import Path
 
 _SCHEMA = """
-CREATE TABLE IF NOT EXISTS annotations (
+CREATE TABLE IF NOT EXISTS answers (
     episode_key TEXT NOT NULL,
     prompt_hash TEXT NOT NULL,
     backend TEXT NOT NULL,
     model TEXT NOT NULL,
-    subtasks TEXT NOT NULL,
-    reasons TEXT NOT NULL,
+    labels TEXT NOT NULL,
     PRIMARY KEY (episode_key, prompt_hash, backend, model)
 )
 """
+_LEGACY = """
+INSERT OR IGNORE INTO answers
+SELECT episode_key, prompt_hash, backend, model, '[' || subtasks || ',' || reasons || ']' FROM annotations
+"""
 
 CacheKey = tuple[str, str, str, str]  # (episode key, prompt hash, backend, model)
-Labels = tuple[tuple[str, ...], tuple[str, ...]]
+Labels = tuple[tuple[str, ...], ...]
 
 
 class AnnotationCache:
@@ -37,24 +41,26 @@ class AnnotationCache:
         with self._lock, self._db:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute(_SCHEMA)
+            tables = {row[0] for row in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if "annotations" in tables:
+                self._db.execute(_LEGACY)
 
     def get(self, key: CacheKey) -> Labels | None:
         with self._lock:
             row = self._db.execute(
-                "SELECT subtasks, reasons FROM annotations"
+                "SELECT labels FROM answers"
                 " WHERE episode_key = ? AND prompt_hash = ? AND backend = ? AND model = ?",
                 key,
             ).fetchone()
         if row is None:
             return None
-        return tuple(json.loads(row[0])), tuple(json.loads(row[1]))
+        return tuple(tuple(values) for values in json.loads(row[0]))
 
     def put(self, key: CacheKey, labels: Labels) -> None:
-        subtasks, reasons = labels
         with self._lock, self._db:
             self._db.execute(
-                "INSERT OR REPLACE INTO annotations VALUES (?, ?, ?, ?, ?, ?)",
-                (*key, json.dumps(list(subtasks)), json.dumps(list(reasons))),
+                "INSERT OR REPLACE INTO answers VALUES (?, ?, ?, ?, ?)",
+                (*key, json.dumps([list(values) for values in labels])),
             )
 
     def close(self) -> None:

@@ -27,6 +27,10 @@ class AnnotatorConfig:
     # Environment variable holding the API key (default OPENAI_API_KEY / GEMINI_API_KEY). The key itself is
     # never a config value, so it is never written to disk, the cache or logs. openai: optional.
     api_key_env: str | None = None
+    # Also ask ECoT's move-reasoning question (`annotate.move_reasons`), one more request per episode: a
+    # reason per frame for `observation.ecot.move_reason` (the heuristic backend writes a template). When it
+    # fails, the episode keeps its subtasks and reasons, its move reasons stay "" and the report says why.
+    move_reasoning: bool = False
     # Frames per segment sent to the VLM, evenly spread from the segment's first to its last frame.
     frames_per_segment: int = 3
     # Frames are resized so their longest side has this many pixels, then encoded as JPEG.
@@ -104,13 +108,16 @@ class AnnotationRequest:
 
 @dataclass(frozen=True)
 class AnnotationResult:
-    """One (subtask, reason) per segment, or why there is none."""
+    """One (subtask, reason) per segment, or why there is none; with `move_reasoning`, one move reason per
+    frame, or why there is none."""
 
     key: str
     subtasks: tuple[str, ...] | None  # one per segment, None on failure
     reasons: tuple[str, ...] | None
     error: str | None = None  # why it failed: the last validation outcome, or the transport error
     cached: bool = False
+    move_reasons: tuple[str, ...] | None = None  # one per frame; None when not asked or failed
+    move_error: str | None = None  # why the move reasons failed (the episode itself is fine)
 
     @property
     def ok(self) -> bool:

@@ -10,16 +10,16 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from tqdm.auto import tqdm
 
 from lerobot_emma.annotate.backends import Backend, BackendError, TransientError, Turn, make_backend
 from lerobot_emma.annotate.cache import AnnotationCache
 from lerobot_emma.annotate.config import AnnotationRequest, AnnotationResult, AnnotatorConfig, check_request
-from lerobot_emma.annotate.heuristic import heuristic_annotation
-from lerobot_emma.annotate.parse import InvalidAnswer, parse_answer
-from lerobot_emma.annotate.prompt import Prompt, build_prompt, retry_feedback
+from lerobot_emma.annotate.parse import InvalidAnswer
+from lerobot_emma.annotate.prompt import Prompt, build_prompt
+from lerobot_emma.annotate.questions import MOVE_REASONS, SEGMENTS, Question
 from lerobot_emma.progress import LineProgress, progress
 
 logger = logging.getLogger(__name__)
@@ -33,13 +33,19 @@ class AnnotationStats:
     ok: int = 0
     failed: int = 0
     cached: int = 0
+    moves_failed: int = 0  # episodes kept without move reasons (`move_reasoning`)
 
     def add(self, result: AnnotationResult) -> None:
         if result.ok:
             self.ok += 1
             self.cached += result.cached
+            self.moves_failed += result.move_error is not None
         else:
             self.failed += 1
+
+
+class Unanswered(ValueError):
+    """No valid answer after the last attempt; the message is the last validation outcome."""
 
 
 class RateLimiter:
@@ -92,10 +98,13 @@ def annotate_many(
 
 def _report(result: AnnotationResult, stats: AnnotationStats, bar: tqdm | LineProgress) -> AnnotationResult:
     stats.add(result)
-    bar.set_postfix(ok=stats.ok, failed=stats.failed, cached=stats.cached, refresh=False)
+    moves = {"moves_failed": stats.moves_failed} if stats.moves_failed else {}
+    bar.set_postfix(ok=stats.ok, failed=stats.failed, cached=stats.cached, **moves, refresh=False)
     bar.update(1)
     if not result.ok and result.error != DRY_RUN:
         logger.warning("annotation failed for %s: %s", result.key, result.error)
+    if result.move_error:
+        logger.warning("no move reasons for %s: %s", result.key, result.move_error)
     return result
 
 
@@ -114,13 +123,21 @@ class _Annotator:
             check_request(request)
             if self._config.dry_run:
                 return self._dry_run(request)
-            if self._backend is None:
-                return _success(request, heuristic_annotation(request))
-            return self._ask(request, self._backend)
-        except (ValueError, BackendError) as error:
-            return _failure(request, self._redact(str(error)))
+            (subtasks, reasons), cached = self._answer(request, SEGMENTS, ())
         except Exception as error:  # one bad episode must not stop the stream
-            return _failure(request, self._redact(f"{type(error).__name__}: {error}"))
+            return _failure(request, self._describe(error))
+        result = AnnotationResult(request.key, subtasks, reasons, cached=cached)
+        if not self._config.move_reasoning:
+            return result
+        try:
+            (move_reasons,), _ = self._answer(request, MOVE_REASONS, subtasks)
+            return replace(result, move_reasons=move_reasons)
+        except Exception as error:
+            return replace(result, move_error=self._describe(error))
+
+    def _describe(self, error: Exception) -> str:
+        known = isinstance(error, ValueError | BackendError)
+        return self._redact(str(error) if known else f"{type(error).__name__}: {error}")
 
     def _dry_run(self, request: AnnotationRequest) -> AnnotationResult:
         prompt = build_prompt(request, self._config)
@@ -129,25 +146,28 @@ class _Annotator:
         )
         return _failure(request, DRY_RUN)
 
-    def _ask(self, request: AnnotationRequest, backend: Backend) -> AnnotationResult:
-        prompt = build_prompt(request, self._config)
+    def _answer(self, request: AnnotationRequest, question: Question, subtasks: tuple[str, ...]) -> tuple:
+        """(validated labels, whether they came from the cache); `Unanswered` after the last attempt."""
+        if self._backend is None:
+            return question.heuristic(request, subtasks), False
+        prompt = question.prompt(request, self._config, subtasks)
         cache_key = (request.key, prompt.digest(), self._config.backend, self._config.model_name)
         if self._cache and (labels := self._cache.get(cache_key)):
-            return _success(request, labels, cached=True)
+            return labels, True
         turns: list[Turn] = []
         outcome = "no response"
         for _ in range(self._config.max_attempts):
-            answer = self._send(backend, prompt, turns)
+            answer = self._send(self._backend, prompt, turns)
             try:
-                labels = parse_answer(answer, prompt.segment_count)
+                labels = question.parse(answer, prompt)
             except InvalidAnswer as error:
                 outcome = error.outcome
-                turns.append((answer, retry_feedback(error.outcome, error.detail, prompt.segment_count)))
+                turns.append((answer, question.feedback(error, prompt)))
                 continue
             if self._cache:
                 self._cache.put(cache_key, labels)
-            return _success(request, labels)
-        return _failure(request, outcome)
+            return labels, False
+        raise Unanswered(outcome)
 
     def _send(self, backend: Backend, prompt: Prompt, turns: list[Turn]) -> str | None:
         """One answer, retrying transient failures with exponential backoff (or the server's Retry-After)."""
@@ -174,11 +194,6 @@ class _Annotator:
             self._backend.close()
         if self._cache:
             self._cache.close()
-
-
-def _success(request: AnnotationRequest, labels: tuple, cached: bool = False) -> AnnotationResult:
-    subtasks, reasons = labels
-    return AnnotationResult(request.key, tuple(subtasks), tuple(reasons), cached=cached)
 
 
 def _failure(request: AnnotationRequest, error: str) -> AnnotationResult:

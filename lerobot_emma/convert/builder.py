@@ -37,6 +37,7 @@ from lerobot_emma.convert.episodes import (
     SkippedEpisode,
     annotated_stream,
     gripper_stream,
+    objects_stream,
     prepared_stream,
 )
 from lerobot_emma.convert.finish import finish_dataset
@@ -44,6 +45,7 @@ from lerobot_emma.convert.frames import extra_features
 from lerobot_emma.episode import EpisodeCandidate, EpisodeSource
 from lerobot_emma.gripper import GripperLocatorConfig
 from lerobot_emma.labels import LabelConfig
+from lerobot_emma.objects import ObjectDetectorConfig
 from lerobot_emma.paths import bridge_rlds_sample_dir
 from lerobot_emma.progress import progress
 
@@ -107,6 +109,9 @@ class BuildConfig:
     # Fill the gripper-pixel columns: `--gripper_locator.method=none|detector|projection` (OWLv2 + SAM
     # detections, fitted to a projection of the end-effector position per episode); see GripperLocatorConfig.
     gripper_locator: GripperLocatorConfig = field(default_factory=GripperLocatorConfig)
+    # Boxes for ECoT's VISIBLE OBJECTS where the source has none: `--object_detector.method=owlv2` detects
+    # the instruction's object and target in every frame of the first camera; see ObjectDetectorConfig.
+    object_detector: ObjectDetectorConfig = field(default_factory=ObjectDetectorConfig)
     # Sharding: this job writes the episodes whose ordinal modulo num_shards equals shard_index.
     num_shards: int = 1
     shard_index: int = 0
@@ -248,6 +253,10 @@ class PartWriter:
         }
         if prepared.gripper_note:
             entry["gripper"] = prepared.gripper_note
+        if prepared.annotation_note:
+            entry["annotation"] = prepared.annotation_note
+        if prepared.objects_note:
+            entry["objects"] = prepared.objects_note
         unknown = {column: sum(frame[column] == "" for frame in frames) for column in schema.ECOT_COLUMNS}
         entry["ecot_unknown"] = {column: n for column, n in unknown.items() if n}
         self.manifest["converted"].append(entry)
@@ -323,6 +332,7 @@ def write_parts(cfg: BuildConfig, parts_dir: Path, source: EpisodeSource | None 
     part = PartWriter(parts_dir / f"part-{next_part:06d}", cfg)
     todo = (c for c in _candidates(cfg, source) if c.ordinal not in done)
     prepared = gripper_stream(prepared_stream(todo, _settings(cfg)), cfg.gripper_locator, cfg.cameras[0])
+    prepared = objects_stream(prepared, cfg.object_detector, cfg.cameras[0])
     stream = annotated_stream(prepared, _annotator(cfg))
     with progress(desc=f"building {cfg.dataset_root.name}", unit="episode") as bar:
         for item in stream:
@@ -356,17 +366,23 @@ def provenance(cfg: BuildConfig, source: EpisodeSource | None = None) -> dict:
     keys = ("cameras", "image_size", "action_mode", "preset", "motion_style", "num_shards")
     settings.update({key: getattr(cfg, key) for key in keys})
     settings["annotator"] = (
-        f"{cfg.annotator.backend} ({cfg.annotator.model_name})" if cfg.annotate else "none"
+        f"{cfg.annotator.backend} ({cfg.annotator.model_name})"
+        + (", with ECoT move reasons" if cfg.annotator.move_reasoning else "")
+        if cfg.annotate
+        else "none"
     )
     settings["gripper_locator"] = cfg.gripper_locator.method
+    settings["object_detector"] = cfg.object_detector.method
     return settings
 
 
 def tallies(converted: list[dict]) -> dict[str, Counter]:
-    """The report's counts over converted episodes (manifest entries): what the gripper locator said (in
-    how many episodes), and how many frames have each ECoT value unknown (ECoT's `""`)."""
+    """The report's counts over converted episodes (manifest entries): what the gripper locator and the
+    annotator said (in how many episodes), and how many frames have each ECoT value unknown (ECoT's `""`)."""
     return {
         "gripper_notes": Counter(item["gripper"] for item in converted if "gripper" in item),
+        "annotation_notes": Counter(item["annotation"] for item in converted if "annotation" in item),
+        "objects_notes": Counter(item["objects"] for item in converted if "objects" in item),
         "ecot_unknown_frames": sum((Counter(item.get("ecot_unknown", {})) for item in converted), Counter()),
     }
 

@@ -30,6 +30,10 @@ def print_summary(summary: BuildSummary) -> None:
     report = read_report(summary.root)
     for note, count in report.get("gripper_notes", {}).items():
         print(f"  gripper pixels ({count} episodes): {note}")
+    for note, count in report.get("annotation_notes", {}).items():
+        print(f"  annotation ({count} episodes): {note}")
+    for note, count in report.get("objects_notes", {}).items():
+        print(f"  visible objects ({count} episodes): {note}")
     for column, count in report.get("ecot_unknown_frames", {}).items():
         print(f"  {column}: unknown (ECoT's empty value) in {count} frames")
     for item in summary.skipped[:10]:

@@ -18,9 +18,10 @@ from lerobot_emma.bridge import CorruptRecordError
 from lerobot_emma.convert.frames import SegmentText, camera_frames, episode_frames, relabel_actions
 from lerobot_emma.episode import Episode, EpisodeCandidate
 from lerobot_emma.gripper import GripperLocatorConfig, load_detector, locate_gripper
-from lerobot_emma.gripper.detector import GripperDetector
+from lerobot_emma.gripper.detector import GripperDetector, OwlSamDetector
 from lerobot_emma.gripper.locate import no_detector_note
 from lerobot_emma.labels import LabelConfig, TrajectoryLabels, label_trajectory
+from lerobot_emma.objects import ObjectDetectorConfig, detect_objects, load_object_detector, object_phrases
 
 
 class SkipEpisode(ValueError):
@@ -52,6 +53,8 @@ class PreparedEpisode:
     images: dict[str, np.ndarray]
     gripper_px: np.ndarray | None = None  # (T, 2) image fractions, NaN = unknown; None = not localised
     gripper_note: str = ""
+    annotation_note: str = ""  # what the annotator could not answer (the episode is still written)
+    objects_note: str = ""  # why VISIBLE OBJECTS were not detected
 
     def request(self) -> AnnotationRequest:
         return AnnotationRequest(
@@ -147,6 +150,39 @@ def gripper_stream(
         yield item
 
 
+def objects_stream(
+    items: Iterator[PreparedEpisode | SkippedEpisode], config: ObjectDetectorConfig, camera: str
+) -> Iterator[PreparedEpisode | SkippedEpisode]:
+    """Fill the object boxes of episodes whose source has none (`objects.detect_objects` on `camera`); the
+    detector is loaded once, when first needed. Without weights the boxes stay unknown, with the reason."""
+    detector = functools.cache(lambda: _object_detector(config))
+    for item in items:
+        if (
+            isinstance(item, PreparedEpisode)
+            and item.episode.object_boxes is None
+            and config.method != "none"
+        ):
+            model, failure = detector()
+            if model is None:
+                item.objects_note = failure
+            else:
+                phrases = object_phrases(item.episode.instruction)
+                boxes = detect_objects(item.images[camera], phrases, model, config.score_threshold)
+                item.episode = replace(item.episode, object_boxes=boxes)
+        yield item
+
+
+def _object_detector(config: ObjectDetectorConfig) -> tuple[OwlSamDetector | None, str]:
+    try:
+        return load_object_detector(config), ""
+    except (OSError, ValueError) as error:  # offline without a local copy, or a bad model id
+        first_line = next(iter(str(error).strip().splitlines()), "")
+        return (
+            None,
+            f"no detector weights available: boxes left unknown ({type(error).__name__}: {first_line})",
+        )
+
+
 def annotated_stream(
     items: Iterator[PreparedEpisode | SkippedEpisode], annotator: AnnotatorConfig | None
 ) -> Iterator[tuple[PreparedEpisode, list[dict]] | SkippedEpisode]:
@@ -169,7 +205,10 @@ def annotated_stream(
             yield waiting.popleft()
         item = waiting.popleft()
         if result.ok:
-            yield item, _frames(item, SegmentText(result.subtasks, result.reasons))
+            if result.move_error:
+                item.annotation_note = f"move reasons: {result.move_error}"
+            text = SegmentText(result.subtasks, result.reasons, result.move_reasons or ())
+            yield item, _frames(item, text)
         else:
             yield SkippedEpisode(
                 item.candidate, SkipEpisode("annotation failed", f"{item.episode.key}: {result.error}")

@@ -19,10 +19,12 @@ PHASE_FEATURE = {"dtype": "string", "shape": (1,), "names": None}
 
 @dataclass(frozen=True)
 class SegmentText:
-    """Per-segment annotation (subtask, reason); the annotation stage fills it, empty until then."""
+    """The annotation: per segment (subtask, reason) and, when asked, ECoT's move reason per frame; the
+    annotation stage fills it, empty until then."""
 
     subtasks: tuple[str, ...] = ()
     reasons: tuple[str, ...] = ()
+    move_reasons: tuple[str, ...] = ()
 
 
 def relabel_actions(episode: Episode) -> Episode:
@@ -123,15 +125,17 @@ def ecot_columns(
 ) -> dict[str, list[str]]:
     """ECoT's per-frame values (`labels.ecot`), ECoT's `""` where a value is not known (yet): no PLAN
     before the subtasks are annotated, no MOVE for a 1-frame episode (ECoT fails on it), no VISIBLE
-    OBJECTS without the source's boxes (simulator recordings have them). MOVE REASONING stays empty: no
-    annotator prompt for it exists yet."""
+    OBJECTS without the source's boxes (simulator recordings have them), no MOVE REASONING unless the
+    annotator was asked for it (`AnnotatorConfig.move_reasoning`) and answered."""
     length = len(episode)
     unknown = [ecot.MISSING] * length
     plan = ecot.plan_per_frame(text.subtasks, labels.segment_ids) if text.subtasks else unknown
+    if text.move_reasons and len(text.move_reasons) != length:
+        raise ValueError(f"{len(text.move_reasons)} move reasons for {length} frames")
     return {
         schema.ECOT_PLAN: plan,
         schema.ECOT_VISIBLE_OBJECTS: _visible_objects(episode.object_boxes, length),
-        schema.ECOT_MOVE_REASON: unknown,
+        schema.ECOT_MOVE_REASON: list(text.move_reasons) or unknown,
         schema.ECOT_MOVE: ecot.move_primitives(episode.states) if length > 1 else unknown,
         schema.ECOT_GRIPPER_POSITION: ecot.gripper_tracks(gripper_px),
     }

@@ -7,6 +7,7 @@ frames whose best box scores under the threshold are NaN, for the projection fit
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -103,7 +104,7 @@ class OwlSamDetector:
         return Detections(pixels, boxes, scores)
 
     def _detect_batch(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        boxes, scores = self._best_boxes(frames)
+        boxes, scores = (column[:, 0] for column in self._owl_boxes(frames, (self.query,)))
         found = scores >= self.score_threshold
         boxes[~found] = np.nan
         pixels = np.column_stack([boxes[:, 0] + boxes[:, 2], boxes[:, 1] + boxes[:, 3]]) / 2
@@ -112,23 +113,46 @@ class OwlSamDetector:
             pixels[found] = np.where(np.isfinite(centroids), centroids, pixels[found])
         return pixels.astype(np.float32), boxes.astype(np.float32), scores.astype(np.float32)
 
-    def _best_boxes(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Top-scoring OWLv2 box per frame as fractions of the frame, and its sigmoid score.
+    @torch.inference_mode()
+    def best_boxes(self, frames: np.ndarray, queries: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """Per frame and text query, the top-scoring OWLv2 box as fractions of the frame, (T, Q, 4)
+        float32 (x0, y0, x1, y1), and its sigmoid score, (T, Q); no threshold. Batched over frames, each
+        frame's image embedding shared by the queries."""
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3:
+            raise ValueError(f"expected frames (T, H, W, 3), got {frames.shape}")
+        if not queries:
+            raise ValueError("give at least one query")
+        parts = [
+            self._owl_boxes(frames[i : i + self.batch_size], tuple(queries))
+            for i in range(0, len(frames), self.batch_size)
+        ]
+        if not parts:
+            return np.zeros((0, len(queries), 4), np.float32), np.zeros((0, len(queries)), np.float32)
+        boxes, scores = (np.concatenate(column).astype(np.float32) for column in zip(*parts, strict=True))
+        return boxes, scores
+
+    def _owl_boxes(self, frames: np.ndarray, queries: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """One OWLv2 pass: the top box per frame and query, (B, Q, 4) fractions of the frame, and (B, Q)
+        scores.
 
         OWLv2 pads each image at the bottom/right to a square before resizing, so its normalised boxes are
         relative to that square: scale by side / width and side / height to get fractions of the frame.
         """
         inputs = self.owl_processor(
-            text=[[self.query]] * len(frames), images=list(frames), return_tensors="pt"
+            text=[list(queries)] * len(frames), images=list(frames), return_tensors="pt"
         ).to(self.device)
         outputs = self.owl_model(**inputs)
-        logits = outputs.logits[..., 0].float()  # (B, patches): the one query
-        best = logits.argmax(dim=1)
-        rows = torch.arange(len(frames), device=logits.device)
-        scores = torch.sigmoid(logits[rows, best]).cpu().numpy()
-        centre_x, centre_y, width, height = outputs.pred_boxes[rows, best].float().cpu().numpy().T
-        corners = np.column_stack(
-            [centre_x - width / 2, centre_y - height / 2, centre_x + width / 2, centre_y + height / 2]
+        logits = outputs.logits.float()  # (B, patches, Q)
+        best = logits.argmax(dim=1)  # (B, Q)
+        rows = torch.arange(len(frames), device=logits.device)[:, None]
+        scores = torch.sigmoid(logits.gather(1, best[:, None, :])[:, 0]).cpu().numpy()  # (B, Q)
+        centre_x, centre_y, width, height = np.moveaxis(
+            outputs.pred_boxes[rows, best].float().cpu().numpy(), -1, 0
+        )
+        corners = np.stack(
+            [centre_x - width / 2, centre_y - height / 2, centre_x + width / 2, centre_y + height / 2],
+            axis=-1,
         )
         frame_h, frame_w = frames.shape[1:3]
         side = max(frame_h, frame_w)

@@ -168,7 +168,7 @@ def test_cache_prevents_a_second_call_and_failures_are_not_cached(vlm, tmp_path,
     assert [r.subtasks for r in second[1:]] == [r.subtasks for r in first[1:]]
     assert (stats.ok, stats.failed, stats.cached) == (3, 0, 2)
     with sqlite3.connect(cache) as db:
-        assert db.execute("SELECT COUNT(*) FROM annotations").fetchone() == (3,)
+        assert db.execute("SELECT COUNT(*) FROM answers").fetchone() == (3,)
     other_model = run(vlm, requests[1:2], cache_path=cache, model="other")
     assert not other_model[0].cached and vlm.hits == 7
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from vlm_fixtures import FakeVLM, Reply
+from vlm_fixtures import FakeVLM, Reply, segment_count, valid_answer
 
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
@@ -39,6 +39,40 @@ def test_subtasks_from_an_openai_compatible_server_reach_the_dataset(
         segment = int(row[schema.SEGMENT_INDEX]) + 1
         assert (row[schema.SUBTASK], row[schema.REASON]) == (f"subtask {segment}", f"reason {segment}")
     assert (tmp_path / "ds.vlm_cache.sqlite").exists()  # a rerun would not ask again
+
+
+def test_unanswered_move_reasons_keep_the_episode_with_ecots_empty_value_and_the_reason(
+    bridge_rlds_sample: Path, tmp_path: Path
+):
+    def segments_only(body: dict) -> Reply:
+        text = body["messages"][0]["content"][0]["text"]
+        return (
+            Reply("I would rather not.")
+            if "<move_reason>" in text
+            else Reply(valid_answer(segment_count(body)))
+        )
+
+    with FakeVLM() as vlm:
+        vlm.default = segments_only
+        annotator = AnnotatorConfig(
+            backend="openai", base_url=f"{vlm.root}/v1", move_reasoning=True, max_attempts=2, progress=False
+        )
+        root = tmp_path / "ds"
+        summary = build(
+            BuildConfig(
+                data_dir=bridge_rlds_sample, root=root, limit=2, use_videos=False, annotator=annotator
+            )
+        )
+        asked = [seen.body["messages"][0]["content"][0]["text"] for seen in vlm.seen]
+    moves = sum("<move_reason>" in text for text in asked)
+    assert summary.converted == 2 and moves == 2 * (len(asked) - moves)  # per episode 1 + 2 attempts
+    rows = _rows(root)
+    assert all(row[schema.SUBTASK].startswith("subtask ") for row in rows)
+    assert all(row[schema.ECOT_MOVE_REASON] == "" for row in rows)
+    report = read_report(root)
+    assert report["annotation_notes"] == {"move reasons: no dict": 2}
+    assert report["ecot_unknown_frames"][schema.ECOT_MOVE_REASON] == len(rows)
+    assert report["settings"]["annotator"].endswith("with ECoT move reasons")
 
 
 def test_an_episode_whose_annotation_fails_is_skipped_not_written(bridge_rlds_sample: Path, tmp_path: Path):

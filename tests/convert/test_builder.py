@@ -16,6 +16,7 @@ from raw_fixtures import write_raw_trajectory
 from tfrecord_edits import black_primary_camera, nan_state, short_actions
 
 from lerobot_emma import schema
+from lerobot_emma.annotate import AnnotatorConfig
 from lerobot_emma.bridge import read_rlds
 from lerobot_emma.convert import BuildConfig, build, read_report
 from lerobot_emma.convert.cli import main
@@ -36,8 +37,14 @@ def source_episodes(bridge_rlds_sample: Path):
 @pytest.fixture(scope="module")
 def png_dataset(bridge_rlds_sample: Path, tmp_path_factory) -> LeRobotDataset:
     root = tmp_path_factory.mktemp("png") / "ds"
+    annotator = AnnotatorConfig(move_reasoning=True, progress=False)
     return _build(
-        bridge_rlds_sample, root, use_videos=False, cameras=["image_0", "image_1"], episodes_per_part=7
+        bridge_rlds_sample,
+        root,
+        use_videos=False,
+        cameras=["image_0", "image_1"],
+        episodes_per_part=7,
+        annotator=annotator,
     )
 
 
@@ -106,13 +113,17 @@ def test_ecot_columns_follow_ecots_rules_and_the_report_counts_the_unknown(
         assert [r[schema.ECOT_PLAN] for r in rows] == ecot.plan_per_frame(subtasks, segments)
         assert rows[0][schema.ECOT_PLAN] == ", ".join(subtasks)  # the whole plan at the start
         assert all(r[schema.ECOT_GRIPPER_POSITION] == "" for r in rows)  # no gripper pixel located
+        # the heuristic annotator's MOVE REASONING joins the frame's MOVE to its SUBTASK
+        for r in rows:
+            move, subtask = r[schema.ECOT_MOVE], r[schema.SUBTASK]
+            held = f"to {subtask}, the arm holds its pose for now"
+            assert r[schema.ECOT_MOVE_REASON] == (
+                held if move == "stop" else f"to {subtask}, the arm should {move} now"
+            )
         for column in schema.ECOT_COLUMNS:
             unknown[column] += sum(r[column] == "" for r in rows)
-    assert (
-        unknown[schema.ECOT_VISIBLE_OBJECTS]
-        == unknown[schema.ECOT_MOVE_REASON]
-        == png_dataset.meta.total_frames
-    )
+    assert unknown[schema.ECOT_VISIBLE_OBJECTS] == png_dataset.meta.total_frames
+    assert unknown[schema.ECOT_MOVE_REASON] == 0
     report = read_report(png_dataset.root)["ecot_unknown_frames"]
     assert report == {column: n for column, n in unknown.items() if n}
 

@@ -21,13 +21,15 @@ FLAGS = [
     "--eval-layouts=1",
     "--demos-per-layout=1",
     "--steps=3",
+    "--tiny-layers=2",
     "--batch-size=2",
     "--warmup-steps=1",
     "--episode-length=3",
     "--max-new-tokens=16",
     "--eval-batch-size=1",
     "--ablations",
-    "--variants=openvla,emma_x,emma_x w/o motion plan,emma_x background",
+    "--ecot",
+    "--variants=openvla,emma_x,ecot,emma_x w/o motion plan,emma_x background",
 ]
 
 
@@ -41,9 +43,9 @@ def _study(out: Path, shared_dir: Path) -> str:
 
 
 def _frames(root: Path) -> dict[str, np.ndarray]:
-    """A recorded dataset's actions and states, frame by frame."""
+    """A recorded dataset's actions, states and ECoT move reasons, frame by frame."""
     tables = [pq.read_table(path) for path in sorted((root / "data").rglob("*.parquet"))]
-    columns = ("action", "observation.state")
+    columns = ("action", "observation.state", "observation.ecot.move_reason")
     return {key: np.array([row for t in tables for row in t.column(key).to_pylist()]) for key in columns}
 
 
@@ -59,13 +61,14 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
             "expert, MIN_MAX + 256-bin tokens",
             "emma_x",
             "openvla",
+            "ecot",
             ABLATION,
             "emma_x background",
         )
         for layouts in ("train", "held-out")
     }
     assert rows["expert", "train"]["successes"] == {"0": False}  # 3 steps are too few, even for the expert
-    for variant in ("emma_x", "openvla"):
+    for variant in ("emma_x", "openvla", "ecot"):
         assert set(rows[variant, "train"]["successes"]) == {"0"}
         assert set(rows[variant, "held-out"]["successes"]) == {"1"}
         assert 0.0 <= rows[variant, "train"]["action_accuracy"] <= 1.0
@@ -73,6 +76,9 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
         assert set(rows[variant, "train"]["first_miss"]) == {"0"}  # the one training episode
         assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
     assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
+    assert 0.0 <= rows["ecot", "train"]["parse_rate"] <= 1.0
+    ecot_config = out / "train" / "ecot" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    assert json.loads(ecot_config.read_text())["cot_format"] == "ecot"
     ablated = json.loads(
         (
             out
@@ -88,6 +94,8 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     assert rows["openvla", "train"]["parse_rate"] is None
     demos = json.loads((out / "demos" / "meta" / "info.json").read_text())
     assert demos["total_episodes"] == 1
+    move_reasons = _frames(out / "demos")["observation.ecot.move_reason"]
+    assert all(reason.startswith("to ") for reason in move_reasons)  # ECoT's MOVE REASONING, heuristic
     expert, on_grid = (_frames(out / folder) for folder in ("demos_expert", "demos"))
     np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
     assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
@@ -98,5 +106,5 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
 
     rerun = _study(out, shared_dir)
     assert "[demos]" in rerun and "exists: kept" in rerun
-    assert rerun.count("checkpoint exists: kept") == 4  # the background row's emma_x once more
+    assert rerun.count("checkpoint exists: kept") == 5  # the background row's emma_x once more
     assert "lerobot-eval on layouts" not in rerun
