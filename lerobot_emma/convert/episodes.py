@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -18,7 +18,6 @@ from lerobot_emma.bridge import CorruptRecordError
 from lerobot_emma.convert.frames import SegmentText, camera_frames, episode_frames, relabel_actions
 from lerobot_emma.episode import Episode, EpisodeCandidate
 from lerobot_emma.gripper import GripperLocatorConfig, load_detector, locate_gripper
-from lerobot_emma.gripper.detector import GripperDetector, OwlSamDetector
 from lerobot_emma.gripper.locate import no_detector_note
 from lerobot_emma.labels import LabelConfig, TrajectoryLabels, label_trajectory
 from lerobot_emma.objects import ObjectDetectorConfig, detect_objects, load_object_detector, object_phrases
@@ -118,12 +117,12 @@ def prepared_stream(
 KNOWN_TRACK = "known track from the source (not localised)"
 
 
-def _detector(config: GripperLocatorConfig) -> tuple[GripperDetector | None, str]:
-    """Load the detector for the whole build; without weights every track stays NaN, with the reason."""
+def _load[C, D](load: Callable[[C], D], config: C, consequence: str) -> tuple[D | None, str]:
+    """A detector from its config; without weights, None and why its output stays unknown."""
     try:
-        return load_detector(config), ""
+        return load(config), ""
     except (OSError, ValueError) as error:  # offline without a local copy, or a bad model id
-        return None, no_detector_note(error)
+        return None, no_detector_note(error, consequence)
 
 
 def gripper_stream(
@@ -134,7 +133,7 @@ def gripper_stream(
     Episodes stream through the builder one at a time, so a projection is fitted per episode here
     (`locate_grippers` fits whole scenes offline); the detector is loaded once, when first needed."""
     per_episode = replace(config, fit_scope="episode")
-    detector = functools.cache(lambda: _detector(config))
+    detector = functools.cache(lambda: _load(load_detector, config, "pixels left NaN"))
     for item in items:
         if isinstance(item, PreparedEpisode):
             if item.episode.gripper_px is not None:
@@ -155,7 +154,7 @@ def objects_stream(
 ) -> Iterator[PreparedEpisode | SkippedEpisode]:
     """Fill the object boxes of episodes whose source has none (`objects.detect_objects` on `camera`); the
     detector is loaded once, when first needed. Without weights the boxes stay unknown, with the reason."""
-    detector = functools.cache(lambda: _object_detector(config))
+    detector = functools.cache(lambda: _load(load_object_detector, config, "boxes left unknown"))
     for item in items:
         if (
             isinstance(item, PreparedEpisode)
@@ -170,17 +169,6 @@ def objects_stream(
                 boxes = detect_objects(item.images[camera], phrases, model, config.score_threshold)
                 item.episode = replace(item.episode, object_boxes=boxes)
         yield item
-
-
-def _object_detector(config: ObjectDetectorConfig) -> tuple[OwlSamDetector | None, str]:
-    try:
-        return load_object_detector(config), ""
-    except (OSError, ValueError) as error:  # offline without a local copy, or a bad model id
-        first_line = next(iter(str(error).strip().splitlines()), "")
-        return (
-            None,
-            f"no detector weights available: boxes left unknown ({type(error).__name__}: {first_line})",
-        )
 
 
 def annotated_stream(

@@ -7,7 +7,7 @@ frames whose best box scores under the threshold are NaN, for the projection fit
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -90,18 +90,19 @@ class OwlSamDetector:
     @torch.inference_mode()
     def detect(self, frames: np.ndarray) -> Detections:
         """Detect the gripper in (T, H, W, 3) uint8 frames of one camera."""
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[-1] != 3:
-            raise ValueError(f"expected frames (T, H, W, 3), got {frames.shape}")
-        parts = [
-            self._detect_batch(frames[i : i + self.batch_size])
-            for i in range(0, len(frames), self.batch_size)
-        ]
+        parts = self._in_batches(frames, self._detect_batch)
         if not parts:
             empty = np.zeros((0, 2), np.float32)
             return Detections(empty, np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
         pixels, boxes, scores = (np.concatenate(column) for column in zip(*parts, strict=True))
         return Detections(pixels, boxes, scores)
+
+    def _in_batches(self, frames: np.ndarray, run: Callable[[np.ndarray], tuple]) -> list[tuple]:
+        """`run` on consecutive batches of `batch_size` frames of (T, H, W, 3) `frames`."""
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3:
+            raise ValueError(f"expected frames (T, H, W, 3), got {frames.shape}")
+        return [run(frames[i : i + self.batch_size]) for i in range(0, len(frames), self.batch_size)]
 
     def _detect_batch(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         boxes, scores = (column[:, 0] for column in self._owl_boxes(frames, (self.query,)))
@@ -118,15 +119,9 @@ class OwlSamDetector:
         """Per frame and text query, the top-scoring OWLv2 box as fractions of the frame, (T, Q, 4)
         float32 (x0, y0, x1, y1), and its sigmoid score, (T, Q); no threshold. Batched over frames, each
         frame's image embedding shared by the queries."""
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[-1] != 3:
-            raise ValueError(f"expected frames (T, H, W, 3), got {frames.shape}")
         if not queries:
             raise ValueError("give at least one query")
-        parts = [
-            self._owl_boxes(frames[i : i + self.batch_size], tuple(queries))
-            for i in range(0, len(frames), self.batch_size)
-        ]
+        parts = self._in_batches(frames, lambda batch: self._owl_boxes(batch, tuple(queries)))
         if not parts:
             return np.zeros((0, len(queries), 4), np.float32), np.zeros((0, len(queries)), np.float32)
         boxes, scores = (np.concatenate(column).astype(np.float32) for column in zip(*parts, strict=True))

@@ -96,11 +96,11 @@ def load_detector(config: GripperLocatorConfig) -> GripperDetector:
     )
 
 
-def no_detector_note(error: Exception) -> str:
-    """Why every track stays NaN: the loader's error, its first line only (transformers adds a paragraph
-    of advice on offline mode)."""
+def no_detector_note(error: Exception, consequence: str = "pixels left NaN") -> str:
+    """Why a detector's output stays unknown: the loader's error, its first line only (transformers adds a
+    paragraph of advice on offline mode)."""
     first_line = next(iter(str(error).strip().splitlines()), "")
-    return f"no detector weights available: pixels left NaN ({type(error).__name__}: {first_line})"
+    return f"no detector weights available: {consequence} ({type(error).__name__}: {first_line})"
 
 
 def _image_hw(episode: Episode, camera: str, config: GripperLocatorConfig) -> tuple[int, int]:
