@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_emma.model.configuration import TINY_PATCH_SIZES
 from lerobot_emma.paths import shared_dir
 from lerobot_emma.reasoning.cot import Ablations
 from lerobot_emma.reasoning.gripper_conventions import GRIPPER_TRANSFORMS
@@ -37,6 +38,9 @@ class EmmaConfig(PreTrainedConfig):
     # `tiny` only: decoder layers of the random Llama (hidden 64). 2 keeps tests fast; the sim study's
     # policies fit their demonstrations far better with 4 (docs/simulation.md).
     tiny_layers: int = 2
+    # `tiny` only: patch size of the random ViTs, 14 (256 image tokens, as OpenVLA's towers) or 28 (64
+    # tokens: a decoder pass over the image 4 times shorter; the CPU sim study's default).
+    tiny_patch_size: int = 14
     # Llama-2 tokenizer: a folder holding `tokenizer.model` or the file itself. Empty = the backbone's
     # `tokenizer.model` (of a Hub id, only that file is downloaded), or for `tiny`
     # `$EMMA_SHARED/data/llama2_tokenizer/tokenizer.model` (there is no folder to look in).
@@ -166,6 +170,8 @@ class EmmaConfig(PreTrainedConfig):
             raise ValueError(f"n_action_bins must be >= 2, got {self.n_action_bins}")
         if self.tiny_layers < 1:
             raise ValueError(f"tiny_layers must be >= 1, got {self.tiny_layers}")
+        if self.tiny_patch_size not in TINY_PATCH_SIZES:
+            raise ValueError(f"tiny_patch_size must be one of {TINY_PATCH_SIZES}, got {self.tiny_patch_size}")
         if self.gripper_source not in GRIPPER_SOURCES:
             raise ValueError(f"gripper_source must be one of {GRIPPER_SOURCES}, got {self.gripper_source!r}")
         if self.reasoning_refresh not in REASONING_REFRESHES:

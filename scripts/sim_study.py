@@ -224,6 +224,7 @@ class Study:
                 "--policy.type=emma",
                 f"--policy.backbone={a.backbone}",
                 f"--policy.tiny_layers={a.tiny_layers}",
+                f"--policy.tiny_patch_size={a.tiny_patch_size}",
                 f"--policy.dtype={a.dtype}",
                 f"--policy.device={a.device}",
                 f"--policy.lora_rank={a.lora_rank}",
@@ -529,6 +530,12 @@ def main() -> int:
     add("--seed", type=int, default=1000)
     add("--backbone", default="tiny", help="tiny, or a checkpoint such as openvla/openvla-7b")
     add("--tiny-layers", type=int, default=8, help="decoder layers of the tiny backbone (ignored otherwise)")
+    add(
+        "--tiny-patch-size",
+        type=int,
+        default=28,
+        help="patch size of the tiny backbone's ViTs: 28 (64 image tokens) or 14 (256, as OpenVLA's towers)",
+    )
     add("--lora-rank", type=int, default=0, help="internal LoRA rank (OpenVLA: 32); 0 = full fine-tuning")
     add("--device", default="cpu")
     add("--dtype", default="float32")
@@ -594,7 +601,11 @@ def main() -> int:
 def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, list[int]]) -> str:
     """The docs/benchmarks.md section."""
     sets = ", ".join(f"{name} {layouts_label(ids)}" for name, ids in layout_sets.items())
-    layers = f" with {args.tiny_layers} decoder layers" if args.backbone == "tiny" else ""
+    layers = (
+        f" with {args.tiny_layers} decoder layers and {args.tiny_patch_size}-px patches"
+        if args.backbone == "tiny"
+        else ""
+    )
     lines = [
         "## Closed-loop study in the Bridge sim (`scripts/sim_study.py`)",
         "",

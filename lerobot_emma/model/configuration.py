@@ -10,6 +10,7 @@ them is refused with a ValueError instead of being built wrong.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,24 @@ TINY_SIGLIP = FeaturizerSpec(
     timm_kwargs=(("embed_dim", 48), ("depth", 3), ("num_heads", 2)),
 )  # fmt: skip
 
+# Patch sizes of the tiny ViTs: 14 as the real towers (256 image tokens at 224 px), or 28 (64 tokens), which
+# makes every decoder pass over the image 4 times shorter (the CPU sim study's default, docs/simulation.md).
+TINY_PATCH_SIZES = (14, 28)
+
+
+def with_patch_size(spec: FeaturizerSpec, patch_size: int) -> FeaturizerSpec:
+    """`spec` with `patch_size` x `patch_size` patches (only for the tiny test towers)."""
+    return dataclasses.replace(spec, timm_kwargs=(*spec.timm_kwargs, ("patch_size", patch_size)))
+
+
+def tiny_vision_backbone_id(fused: bool = True, patch_size: int = 14) -> str:
+    """`tiny-dinosiglip-224px` (fused) or `tiny-siglip-224px`, with a `-patch28` suffix for 28-px patches."""
+    if patch_size not in TINY_PATCH_SIZES:
+        raise ValueError(f"tiny patch_size must be one of {TINY_PATCH_SIZES}, got {patch_size}")
+    base = "tiny-dinosiglip-224px" if fused else "tiny-siglip-224px"
+    return base if patch_size == 14 else f"{base}-patch{patch_size}"
+
+
 # `vision_backbone_id` -> featurizers; two featurizers = the fused (channel-stacked) backbone.
 VISION_BACKBONES: dict[str, tuple[FeaturizerSpec, ...]] = {
     "dinosiglip-vit-so-224px": (DINOV2_L, SIGLIP_SO400M),  # openvla-7b, Emma-X
@@ -52,6 +71,8 @@ VISION_BACKBONES: dict[str, tuple[FeaturizerSpec, ...]] = {
     "dinov2-vit-l": (DINOV2_L,),
     "tiny-dinosiglip-224px": (TINY_DINOV2, TINY_SIGLIP),
     "tiny-siglip-224px": (TINY_SIGLIP,),
+    "tiny-dinosiglip-224px-patch28": (with_patch_size(TINY_DINOV2, 28), with_patch_size(TINY_SIGLIP, 28)),
+    "tiny-siglip-224px-patch28": (with_patch_size(TINY_SIGLIP, 28),),
 }
 # `llm_backbone_id` -> the HF model it was initialised from (written as `hf_llm_id`). Llama family only.
 LLM_BACKBONES: dict[str, str | None] = {
@@ -221,11 +242,14 @@ def openvla_7b_config(**overrides: Any) -> OpenVLAConfig:
     return OpenVLAConfig(**overrides)
 
 
-def tiny_config(vocab_size: int = 32000, fused: bool = True, **text_overrides: Any) -> OpenVLAConfig:
+def tiny_config(
+    vocab_size: int = 32000, fused: bool = True, patch_size: int = 14, **text_overrides: Any
+) -> OpenVLAConfig:
     """A small random model of the same structure: two tiny ViTs (or one), a 2-layer Llama, hidden 64.
 
     `vocab_size` is the tokenizer's (32000 = the real Llama-2 vocabulary, so the real tokenizer and action
     ids work); the embedding gets one pad row and is padded up to a multiple of 64, as in the reference.
+    `patch_size` is the ViTs' (`TINY_PATCH_SIZES`).
     """
     if vocab_size % 64 or vocab_size < 320:
         raise ValueError(
@@ -242,7 +266,7 @@ def tiny_config(vocab_size: int = 32000, fused: bool = True, **text_overrides: A
         **text_overrides,
     }
     return OpenVLAConfig(
-        vision_backbone_id="tiny-dinosiglip-224px" if fused else "tiny-siglip-224px",
+        vision_backbone_id=tiny_vision_backbone_id(fused, patch_size),
         llm_backbone_id="tiny-llama2-pure",
         arch_specifier=ARCH_SPECIFIERS[fused],
         text_config=text_config,

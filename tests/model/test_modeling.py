@@ -362,3 +362,24 @@ def test_tiny_config_vocabularies():
     assert (small.vocab_size, small.pad_token_id, small.llama_config().vocab_size) == (512, 512, 576)
     with pytest.raises(ValueError, match="multiple of 64"):
         tiny_config(vocab_size=500)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_tiny_patch_28_gives_64_image_tokens_and_round_trips(fused, build_tiny, tmp_path):
+    """28-px patches: 64 image tokens in the decoder instead of 256, the same pixels in; the id that
+    names them survives save/load, so a checkpoint rebuilds the same towers."""
+    model = build_tiny(fused=fused, patch_size=28)
+    assert model.num_patches == 64
+    assert model.config.vision_backbone_id.endswith("-patch28")
+    channels = 6 if fused else 3
+    pixels = torch.randn(1, channels, 224, 224)
+    with torch.no_grad():
+        logits = model(input_ids=PROMPT, pixel_values=pixels).logits
+    assert logits.shape == (1, PROMPT.shape[1] + 64, 32064)
+    model.save_pretrained(tmp_path)
+    loaded = OpenVLAModel.from_pretrained(tmp_path).eval()
+    assert loaded.num_patches == 64
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(input_ids=PROMPT, pixel_values=pixels).logits, logits)
+    with pytest.raises(ValueError, match="patch_size must be one of"):
+        tiny_config(patch_size=16)

@@ -207,14 +207,18 @@ def test_bfloat16_tiny_policy_trains_and_acts(make_tiny, emma_dataset, lora_rank
     assert torch.isfinite(post(normalised)).all()
 
 
-def test_a_deeper_tiny_lora_checkpoint_rebuilds_its_base_at_that_depth(make_tiny, emma_dataset, tmp_path):
-    policy, pre, _ = make_tiny(lora_rank=4, tiny_layers=3, max_new_tokens=8)
+def test_a_reshaped_tiny_lora_checkpoint_rebuilds_its_base_in_that_shape(make_tiny, emma_dataset, tmp_path):
+    policy, pre, _ = make_tiny(lora_rank=4, tiny_layers=3, tiny_patch_size=28, max_new_tokens=8)
     assert policy.model.language_model.config.num_hidden_layers == 3
+    assert policy.model.num_patches == 64
     perturb_adapters(policy)
     batch = pre(raw_batch(emma_dataset, INDICES))
     expected = losses(policy, batch)
     policy.save_pretrained(tmp_path)
     names, _ = saved_tensors(tmp_path)
     assert len(names) == 2 * len(LLM_LINEAR) * 3
-    loaded = EmmaPolicy.from_pretrained(tmp_path)  # `tiny_layers` comes back with config.json
+    loaded = EmmaPolicy.from_pretrained(
+        tmp_path
+    )  # `tiny_layers`, `tiny_patch_size` come back with config.json
+    assert loaded.model.num_patches == 64
     torch.testing.assert_close(losses(loaded, batch), expected, rtol=0, atol=0)
