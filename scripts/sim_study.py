@@ -24,8 +24,9 @@ Stages, each a real command run as a user would, each skipped when its output ex
    `emma_x` without the motion plan / the look-ahead gripper / the grounded reasoning. With
    `--refresh-variants`, Emma-X's checkpoint is also evaluated with the cheaper reasoning refresh modes
    (`INFERENCE_VARIANTS`, no training of their own).
-4. Open loop on the training frames: action-token accuracy (teacher forcing), and how often the
-   generated text parses completely (greedy generation on a sample of frames).
+4. Open loop on the training frames: action-token accuracy (teacher forcing), and greedy generation on
+   every frame, in batches as `lerobot-eval` batches its envs: the share of frames acted exactly, the
+   first frame of each episode that is not, and how often the generated text parses completely.
 5. `lerobot-eval --env.type=simpler_bridge` per variant on the training layouts, and on `--eval-layouts`.
 6. `study.json` under --out; with --record, the table in docs/benchmarks.md and docs/img/sim_study.png.
 
@@ -287,33 +288,36 @@ class Study:
         cached.write_text(json.dumps(result))
         return result
 
-    @staticmethod
-    def _greedy(policy, pre, dataset) -> dict:
+    def _greedy(self, policy, pre, dataset) -> dict:
         """Greedy generation on every training frame from its prompt alone (the frame's targets are cut
         off), as the policy acts in closed loop: the share of frames whose action is the demonstration's
         (every bin), the first frame of each episode where it is not (None: none), and for the reasoning
         formats how often the generated text parsed completely. A policy that reproduces every frame of a
-        demonstration reproduces the demonstration in the (deterministic) simulator."""
+        demonstration reproduces the demonstration in the (deterministic) simulator. Frames go in batches
+        of `--eval-batch-size`, as `lerobot-eval` batches its envs."""
         from lerobot.utils.collate import lerobot_collate_fn
 
         from lerobot_emma.reasoning.gripper_conventions import transform_gripper
 
         tokens = policy.action_tokenizer
         exact, parsed, first_miss = 0, 0, {}
-        for index in progress(range(len(dataset)), desc="greedy", unit="frame"):
-            item = dataset[index]
-            batch = pre(lerobot_collate_fn([item]))
-            label_ids = batch[INPUT_IDS][0][batch[ACTION_MASK][0]][:ACTION_DIM]
-            wanted = transform_gripper(tokens.decode(label_ids), policy.config.gripper_transform)
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=self.args.eval_batch_size, collate_fn=lerobot_collate_fn
+        )
+        for raw in progress(loader, desc="greedy", unit="batch"):
+            batch = pre(raw)
             policy.reset()
-            action = policy.select_action(batch)[0].cpu()
-            hit = bool(torch.allclose(action, wanted.float(), atol=1e-4))
-            exact += hit
-            parsed += policy.last_reasoning[0].complete
-            episode, frame = int(item["episode_index"]), int(item["frame_index"])
-            first_miss.setdefault(episode, None)
-            if not hit and first_miss[episode] is None:
-                first_miss[episode] = frame
+            actions = policy.select_action(batch).cpu()  # [B, 7]
+            for row, action in enumerate(actions):
+                label_ids = batch[INPUT_IDS][row][batch[ACTION_MASK][row]][:ACTION_DIM]
+                wanted = transform_gripper(tokens.decode(label_ids), policy.config.gripper_transform)
+                hit = bool(torch.allclose(action, wanted.float(), atol=1e-4))
+                exact += hit
+                parsed += policy.last_reasoning[row].complete
+                episode, frame = int(raw["episode_index"][row]), int(raw["frame_index"][row])
+                first_miss.setdefault(episode, None)
+                if not hit and first_miss[episode] is None:
+                    first_miss[episode] = frame
         reasoning = policy.config.cot_format != "openvla"
         return {
             "greedy_exact": exact / len(dataset),

@@ -34,11 +34,12 @@ def to_uint8_hwc(image: ImageLike) -> np.ndarray:
     if isinstance(image, torch.Tensor):
         if image.ndim != 3 or image.shape[0] != 3:
             raise ValueError(f"a tensor image must be CHW with 3 channels, got shape {list(image.shape)}")
+        # Contiguous HWC: PIL copies a strided array element by element (about 1.5 ms a 256 px frame).
         if image.dtype == torch.uint8:
-            return image.permute(1, 2, 0).cpu().numpy()
+            return image.permute(1, 2, 0).contiguous().cpu().numpy()
         if image.dtype not in (torch.float32, torch.float64):
             raise ValueError(f"a tensor image must be uint8, float32 or float64, got {image.dtype}")
-        return float_to_uint8(image.detach().cpu().numpy()).transpose(1, 2, 0)
+        return np.ascontiguousarray(float_to_uint8(image.detach().cpu().numpy()).transpose(1, 2, 0))
     if isinstance(image, np.ndarray):
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(
