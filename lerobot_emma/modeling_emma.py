@@ -85,9 +85,7 @@ def build_backbone(config: EmmaConfig) -> OpenVLAModel:
     if config.backbone == TINY_BACKBONE:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(TINY_SEED)
-            return OpenVLAModel.from_config(
-                backbone_config(config.backbone, config.tiny_layers, config.tiny_patch_size), dtype=dtype
-            )
+            return OpenVLAModel.from_config(backbone_config(config), dtype=dtype)
     return OpenVLAModel.from_pretrained(config.backbone, dtype=dtype)
 
 
@@ -231,9 +229,7 @@ class EmmaPolicy(PreTrainedPolicy):
         if BACKBONE_KEY in metadata:
             architecture = OpenVLAConfig.from_dict(json.loads(metadata[BACKBONE_KEY]))
         else:
-            architecture = backbone_config(
-                self.config.backbone, self.config.tiny_layers, self.config.tiny_patch_size
-            )
+            architecture = backbone_config(self.config)
         dtype = getattr(torch, self.config.dtype)
         model = OpenVLAModel.from_config(architecture, device="meta", dtype=dtype)
         weights = {

@@ -65,12 +65,12 @@ ACTION_DIM = 7
 GRIPPER_DIM = 6  # Bridge action layout: 6 end-effector deltas, then the gripper
 
 
-def backbone_config(backbone: str, tiny_layers: int = 2, tiny_patch_size: int = 14) -> OpenVLAConfig:
-    """The backbone's architecture config without loading weights (the image pipeline depends on it);
-    `tiny_layers` and `tiny_patch_size` shape the `tiny` model (the `EmmaConfig` fields of those names)."""
-    if backbone == TINY_BACKBONE:
-        return tiny_config(patch_size=tiny_patch_size, num_hidden_layers=tiny_layers)
-    return OpenVLAConfig.from_json_file(checkpoint_file(backbone, "config.json"))
+def backbone_config(config: EmmaConfig) -> OpenVLAConfig:
+    """The policy's backbone architecture without loading weights (the image pipeline depends on it):
+    `tiny` is shaped by `tiny_layers` and `tiny_patch_size`, a checkpoint by its `config.json`."""
+    if config.backbone == TINY_BACKBONE:
+        return tiny_config(patch_size=config.tiny_patch_size, num_hidden_layers=config.tiny_layers)
+    return OpenVLAConfig.from_json_file(checkpoint_file(config.backbone, "config.json"))
 
 
 @functools.lru_cache(maxsize=4)
@@ -367,7 +367,7 @@ def make_emma_pre_post_processors(
     """The Emma pipelines (see the module docstring for the step order and why)."""
     config.validate_features()
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    backbone = backbone_config(config.backbone, config.tiny_layers, config.tiny_patch_size)
+    backbone = backbone_config(config)
     pack = EmmaPackInputsStep(
         tokenizer_path=config.resolved_tokenizer_path(),
         camera_key=config.camera_key,

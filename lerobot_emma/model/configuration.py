@@ -52,7 +52,9 @@ TINY_PATCH_SIZES = (14, 28)
 
 
 def with_patch_size(spec: FeaturizerSpec, patch_size: int) -> FeaturizerSpec:
-    """`spec` with `patch_size` x `patch_size` patches (only for the tiny test towers)."""
+    """`spec` with `patch_size` x `patch_size` patches (only for the tiny test towers; 14 is timm's own)."""
+    if patch_size == 14:
+        return spec
     return dataclasses.replace(spec, timm_kwargs=(*spec.timm_kwargs, ("patch_size", patch_size)))
 
 
@@ -64,15 +66,22 @@ def tiny_vision_backbone_id(fused: bool = True, patch_size: int = 14) -> str:
     return base if patch_size == 14 else f"{base}-patch{patch_size}"
 
 
+def tiny_vision_backbones() -> dict[str, tuple[FeaturizerSpec, ...]]:
+    """The tiny entries of `VISION_BACKBONES`: fused and SigLIP-only, at every `TINY_PATCH_SIZES`."""
+    backbones = {}
+    for patch_size in TINY_PATCH_SIZES:
+        dino, siglip = with_patch_size(TINY_DINOV2, patch_size), with_patch_size(TINY_SIGLIP, patch_size)
+        backbones[tiny_vision_backbone_id(True, patch_size)] = (dino, siglip)
+        backbones[tiny_vision_backbone_id(False, patch_size)] = (siglip,)
+    return backbones
+
+
 # `vision_backbone_id` -> featurizers; two featurizers = the fused (channel-stacked) backbone.
 VISION_BACKBONES: dict[str, tuple[FeaturizerSpec, ...]] = {
     "dinosiglip-vit-so-224px": (DINOV2_L, SIGLIP_SO400M),  # openvla-7b, Emma-X
     "siglip-vit-so400m": (SIGLIP_SO400M,),  # ECoT's SigLIP-only checkpoint
     "dinov2-vit-l": (DINOV2_L,),
-    "tiny-dinosiglip-224px": (TINY_DINOV2, TINY_SIGLIP),
-    "tiny-siglip-224px": (TINY_SIGLIP,),
-    "tiny-dinosiglip-224px-patch28": (with_patch_size(TINY_DINOV2, 28), with_patch_size(TINY_SIGLIP, 28)),
-    "tiny-siglip-224px-patch28": (with_patch_size(TINY_SIGLIP, 28),),
+    **tiny_vision_backbones(),
 }
 # `llm_backbone_id` -> the HF model it was initialised from (written as `hf_llm_id`). Llama family only.
 LLM_BACKBONES: dict[str, str | None] = {

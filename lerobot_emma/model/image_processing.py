@@ -34,7 +34,7 @@ def to_uint8_hwc(image: ImageLike) -> np.ndarray:
     if isinstance(image, torch.Tensor):
         if image.ndim != 3 or image.shape[0] != 3:
             raise ValueError(f"a tensor image must be CHW with 3 channels, got shape {list(image.shape)}")
-        # Contiguous HWC: PIL copies a strided array element by element (about 1.5 ms a 256 px frame).
+        # Contiguous HWC: PIL would copy a strided array element by element, several times slower.
         if image.dtype == torch.uint8:
             return image.permute(1, 2, 0).contiguous().cpu().numpy()
         if image.dtype not in (torch.float32, torch.float64):

@@ -217,8 +217,7 @@ def test_a_reshaped_tiny_lora_checkpoint_rebuilds_its_base_in_that_shape(make_ti
     policy.save_pretrained(tmp_path)
     names, _ = saved_tensors(tmp_path)
     assert len(names) == 2 * len(LLM_LINEAR) * 3
-    loaded = EmmaPolicy.from_pretrained(
-        tmp_path
-    )  # `tiny_layers`, `tiny_patch_size` come back with config.json
+    # `tiny_layers` and `tiny_patch_size` come back with config.json
+    loaded = EmmaPolicy.from_pretrained(tmp_path)
     assert loaded.model.num_patches == 64
     torch.testing.assert_close(losses(loaded, batch), expected, rtol=0, atol=0)

@@ -271,7 +271,7 @@ def test_pack_step_serialises_plain_values_only(make_tiny):
 def test_a_hub_backbone_fetches_only_its_config_and_tokenizer(hub_file_downloads, tmp_path):
     """Offline (`hub_file_downloads`): no snapshot of the backbone's weights is downloaded."""
     backbone_tiny_config().to_json_file(tmp_path / "config.json")
-    assert backbone_config("openvla/openvla-7b") == backbone_tiny_config()
+    assert backbone_config(EmmaConfig(backbone="openvla/openvla-7b")) == backbone_tiny_config()
     tokenizer = EmmaConfig(backbone="openvla/openvla-7b").resolved_tokenizer_path()
     assert tokenizer == str(tmp_path / "tokenizer.model")
     repo = "openvla/openvla-7b"
