@@ -367,13 +367,15 @@ class EmmaPolicy(PreTrainedPolicy):
     def _split_stats(self, token_loss: Tensor, logits: Tensor, targets: Tensor, is_action: Tensor) -> dict:
         """Action-token loss/accuracy, the L1 of the decoded actions, and the reasoning (CoT) part, for
         logging, over the N supervised tokens ([N] losses, [N, V] logits). The L1 is in the normalised
-        [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an end bin)."""
+        [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an end bin).
+        A token counts as correct when its target has the highest logit (greedy decoding's pick but for
+        exact ties): a max over [N, V] costs a fifth of an argmax on CPU, and N is ~1000 per Emma-X batch."""
         cot = ~is_action
         with torch.no_grad():
-            predicted = logits.argmax(-1)
-            correct = (predicted == targets).float()
+            correct = (logits.gather(1, targets[:, None])[:, 0] == logits.amax(-1)).float()
+            predicted = logits[is_action].argmax(-1)  # the action rows only: few
             decode = self.action_tokenizer.decode
-            l1 = (decode(predicted[is_action], strict=False) - decode(targets[is_action], strict=False)).abs()
+            l1 = (decode(predicted, strict=False) - decode(targets[is_action], strict=False)).abs()
             return {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),

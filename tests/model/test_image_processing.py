@@ -57,6 +57,8 @@ def test_float_images_round_back_to_their_uint8_levels():
         assert np.array_equal(float_to_uint8(levels.astype(dtype) / dtype(255)), levels)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         float_to_uint8(np.array([0.5, 1.01]))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        float_to_uint8(np.array([0.5, np.nan], dtype=np.float32))
 
 
 def test_matches_torchvision_as_the_reference_processor_calls_it():
