@@ -369,7 +369,8 @@ class EmmaPolicy(PreTrainedPolicy):
         logging, over the N supervised tokens ([N] losses, [N, V] logits). The L1 is in the normalised
         [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an end bin).
         A token counts as correct when its target has the highest logit (greedy decoding's pick but for
-        exact ties): a max over [N, V] costs a fifth of an argmax on CPU, and N is ~1000 per Emma-X batch."""
+        exact ties): a max over [N, V] is much cheaper than an argmax on CPU, and N is ~1000 per Emma-X
+        batch."""
         cot = ~is_action
         with torch.no_grad():
             correct = (logits.gather(1, targets[:, None])[:, 0] == logits.amax(-1)).float()

@@ -52,8 +52,9 @@ def to_uint8_hwc(image: ImageLike) -> np.ndarray:
 def float_to_uint8(values: np.ndarray) -> np.ndarray:
     """[0, 1] floats -> the uint8 levels they came from (nearest level).
 
-    In the input's own precision: a level k / 255 times 255 is off k by at most 255 ulps of float32 (3e-5),
-    far from the 0.5 that would change the rounding. A NaN fails the range check (it compares false)."""
+    In the input's own precision: in float32, a level k / 255 times 255 is off k by at most about 3e-5
+    (k * 2**-23), far from the 0.5 that would change the rounding. A NaN fails the range check (it
+    compares false)."""
     if values.size and not (values.min() >= 0.0 and values.max() <= 1.0):
         raise ValueError(
             f"float images must lie in [0, 1], got range [{np.nanmin(values)}, {np.nanmax(values)}]"
