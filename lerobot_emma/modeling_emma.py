@@ -46,6 +46,7 @@ from torch import Tensor, nn
 from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.configuration import OpenVLAConfig
+from lerobot_emma.model.head_loss import HeadLoss, linear_cross_entropy
 from lerobot_emma.model.modeling import IGNORE_INDEX, OpenVLAModel
 from lerobot_emma.model_card import build_model_card
 from lerobot_emma.processor_emma import (
@@ -329,8 +330,9 @@ class EmmaPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict[str, Any]]:
         """Token cross-entropy on the targets; `reduction="none"` gives one loss per sample.
 
-        The logits are computed at the supervised positions only (`OpenVLAModel.logits_at`): the same
-        loss, statistics and gradients as the full [B, L + 256, V] logits, at a fraction of the cost.
+        The LM head is evaluated at the supervised positions only, by a loss that keeps nothing of its
+        [N, V] logits but their softmax (`_head_loss`, `model.head_loss`): the same loss, statistics and
+        gradients as the full [B, L + 256, V] logits up to float rounding, at a fraction of the cost.
         """
         if reduction not in ("mean", "none"):
             raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
@@ -343,14 +345,26 @@ class EmmaPolicy(PreTrainedPolicy):
         input_ids = (
             self._noisy_action_inputs(batch[INPUT_IDS], action_mask) if self.training else batch[INPUT_IDS]
         )
-        logits = self.model.logits_at(input_ids, batch[PIXEL_VALUES], batch[ATTENTION_MASK], selected).float()
-        flat_targets = targets[trained]  # [N]
-        flat_loss = F.cross_entropy(logits, flat_targets, reduction="none")  # [N]
-        token_loss = torch.zeros(targets.shape, dtype=flat_loss.dtype, device=flat_loss.device)
-        token_loss = token_loss.masked_scatter(trained, flat_loss)  # [B, L - 1], 0 where untrained
+        pixels, attention = batch[PIXEL_VALUES], batch[ATTENTION_MASK]
+        hidden = self.model.hidden_states(input_ids, pixels, attention)  # [B, P + L, H]
+        flat_targets, flat_is_action = targets[trained], is_action[trained]  # [N]
+        scores = self._head_loss(hidden, selected, flat_targets, flat_is_action)
+        token_loss = torch.zeros(targets.shape, dtype=scores.loss.dtype, device=scores.loss.device)
+        token_loss = token_loss.masked_scatter(trained, scores.loss)  # [B, L - 1], 0 where untrained
         per_sample = token_loss.sum(1) / trained.sum(1).clamp(min=1)
-        stats = self._split_stats(flat_loss, logits, flat_targets, is_action[trained])
+        stats = self._split_stats(scores, flat_targets, flat_is_action)
         return (per_sample if reduction == "none" else per_sample.mean()), stats
+
+    def _head_loss(self, hidden: Tensor, selected: Tensor, targets: Tensor, is_action: Tensor) -> HeadLoss:
+        """The head's float32 token losses at the `selected` [B, P + L] positions of `hidden`, whether each
+        target is the top logit, and the predicted ids of the action rows."""
+        head = self.model.language_model.get_output_embeddings()
+        if type(head) is not nn.Linear or head.bias is not None:
+            raise TypeError(
+                f"the training loss needs the LM head as a bias-free nn.Linear, got {type(head).__name__}: "
+                "adapters on the LM head are not supported (leave it out of the LoRA/peft targets)"
+            )
+        return linear_cross_entropy(hidden[selected], head.weight, targets, is_action)
 
     def _noisy_action_inputs(self, input_ids: Tensor, action_mask: Tensor) -> Tensor:
         """`action_input_noise_bins`: a share of the action ids fed to the model moved by 1..k bins (kept
@@ -364,19 +378,16 @@ class EmmaPolicy(PreTrainedPolicy):
         first, last = self.action_tokenizer.first_id, self.action_tokenizer.last_id
         return torch.where(hit, (input_ids + sign * magnitude).clamp(first, last), input_ids)
 
-    def _split_stats(self, token_loss: Tensor, logits: Tensor, targets: Tensor, is_action: Tensor) -> dict:
+    def _split_stats(self, scores: HeadLoss, targets: Tensor, is_action: Tensor) -> dict:
         """Action-token loss/accuracy, the L1 of the decoded actions, and the reasoning (CoT) part, for
-        logging, over the N supervised tokens ([N] losses, [N, V] logits). The L1 is in the normalised
-        [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an end bin).
-        A token counts as correct when its target has the highest logit (greedy decoding's pick but for
-        exact ties): a max over [N, V] is much cheaper than an argmax on CPU, and N is ~1000 per Emma-X
-        batch."""
+        logging, over the N supervised tokens. The L1 is in the normalised [-1, 1] space, predicted ids
+        decoded as the reference does (a non-action id counts as an end bin). A token counts as correct
+        when its target has the highest logit (greedy decoding's pick but for exact ties)."""
         cot = ~is_action
         with torch.no_grad():
-            correct = (logits.gather(1, targets[:, None])[:, 0] == logits.amax(-1)).float()
-            predicted = logits[is_action].argmax(-1)  # the action rows only: few
+            token_loss, correct = scores.loss.detach(), scores.correct.float()
             decode = self.action_tokenizer.decode
-            l1 = (decode(predicted, strict=False) - decode(targets[is_action], strict=False)).abs()
+            l1 = (decode(scores.predicted, strict=False) - decode(targets[is_action], strict=False)).abs()
             return {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),

@@ -1,15 +1,20 @@
-"""Benchmark: the tiny `lerobot-train` step, LM-head logits at every position (before) vs at the supervised
-positions only (after), in samples/s and peak RSS.
+"""Benchmark: the tiny `lerobot-train` step with the LM head's loss computed three ways, in samples/s and
+peak RSS: logits at every position (before), materialised logits at the supervised positions only, and the
+chunked loss at the supervised positions that training uses (after).
 
-    python scripts/bench_train.py [--dataset outputs/sim_study/demos] [--steps 12] [--batch-size 8]
-                                  [--formats emma_x openvla] [--no-record]
+    python scripts/bench_train.py [--dataset outputs/sim_study/demos] [--steps 20] [--rounds 3]
+                                  [--batch-size 8] [--formats emma_x openvla] [--no-record]
 
-Each (format, path) runs in a fresh child process (so its peak RSS is its own) and times what
+Each run of a (format, path) is a fresh child process (so its peak RSS is its own); the paths run in turn,
+`--rounds` times, and the median is reported, as this shared 2-core machine's speed drifts by tens of
+percent between minutes. A run times what
 `lerobot-train` does per step: fetch and collate a batch (PNG frames, `num_workers=0`), the Emma
-preprocessor, forward, backward, AdamW, after two warm-up steps. "before" is `OpenVLAModel.logits_at`
-with the head applied everywhere and the supervised rows picked afterwards: the cost of the former
-full-logits loss, with the same result. The dataset defaults to the sim study's demos (`make sim-study`
-records them); any Emma dataset works. Rewrites the `bench_train` section of docs/benchmarks.md.
+preprocessor, forward, backward, AdamW, after two warm-up steps. The first two replace
+`EmmaPolicy._head_loss` by plain autograd ops on [N, V] logits: the head applied everywhere and the
+supervised rows picked afterwards (the former full-logits loss), or applied to the supervised rows, then
+`F.cross_entropy`; all three give the same loss and gradients up to float rounding. The dataset
+defaults to the sim study's demos (`make sim-study` records them); any Emma dataset works. Rewrites the
+`bench_train` section of docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -23,13 +28,33 @@ from pathlib import Path
 
 from benchlib import machine, publish
 
-PATHS = ("before", "after")
+from lerobot_emma.model import head_loss
+
+PATHS = ("everywhere", "supervised", "chunked")
+LABELS = {
+    "everywhere": "before: logits everywhere",
+    "supervised": "logits at the supervised rows",
+    "chunked": "after: chunked loss at the supervised rows",
+}
 
 
-def full_head_logits_at(self, input_ids, pixel_values, attention_mask, selected):
-    """The former cost: logits [B, L + 256, V] at every position, then the supervised rows."""
-    hidden = self.hidden_states(input_ids, pixel_values, attention_mask)
-    return self.language_model.get_output_embeddings()(hidden)[selected]
+def materialised_head_loss(everywhere: bool):
+    """`EmmaPolicy._head_loss` as plain autograd ops on the [N, V] logits."""
+    import torch.nn.functional as F
+
+    from lerobot_emma.model.head_loss import HeadLoss
+
+    def head_loss(self, hidden, selected, targets, is_action):
+        head = self.model.language_model.get_output_embeddings()
+        logits = (head(hidden)[selected] if everywhere else head(hidden[selected])).float()  # [N, V]
+        detached = logits.detach()
+        return HeadLoss(
+            F.cross_entropy(logits, targets, reduction="none"),
+            detached.gather(1, targets[:, None])[:, 0] == detached.amax(-1),
+            detached[is_action].argmax(-1),
+        )
+
+    return head_loss
 
 
 def measure(dataset: str, cot_format: str, path: str, steps: int, batch_size: int, queue) -> None:
@@ -40,11 +65,11 @@ def measure(dataset: str, cot_format: str, path: str, steps: int, batch_size: in
     from lerobot.utils.collate import lerobot_collate_fn
 
     from lerobot_emma.configuration_emma import EmmaConfig
-    from lerobot_emma.model.modeling import OpenVLAModel
+    from lerobot_emma.modeling_emma import EmmaPolicy
     from lerobot_emma.processor_emma import INPUT_IDS, LABELS, make_emma_pre_post_processors
 
-    if path == "before":
-        OpenVLAModel.logits_at = full_head_logits_at
+    if path != "chunked":
+        EmmaPolicy._head_loss = materialised_head_loss(everywhere=path == "everywhere")
     torch.manual_seed(0)
     data = LeRobotDataset("local/bench", root=dataset)
     config = EmmaConfig(backbone="tiny", device="cpu", dtype="float32", cot_format=cot_format)
@@ -81,16 +106,18 @@ def run_child(*args) -> dict:
     return result
 
 
-def head_memory_gib(batch: int, positions: int, vocab: int = 32064) -> float:
-    """Logits activations of the loss for the 7B in bf16 training: the bf16 logits, their float32 copy
-    and float32 log-softmax, kept for the backward pass."""
-    return batch * positions * vocab * (2 + 4 + 4) / 2**30
+def head_memory_gib(batch: int, positions: int, bytes_per_logit: int, vocab: int = 32064) -> float:
+    """The loss's activations for the 7B in bf16 training, kept for the backward pass, at `bytes_per_logit`:
+    10 for the plain ops (the bf16 logits, their float32 copy and float32 log-softmax), 4 for the chunked
+    loss (the float32 softmax only)."""
+    return batch * positions * vocab * bytes_per_logit / 2**30
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", default="outputs/sim_study/demos")
-    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3, help="runs of every path, interleaved; the median")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--formats", nargs="+", default=["emma_x", "openvla"])
     parser.add_argument("--no-record", action="store_true")
@@ -100,42 +127,51 @@ def main() -> int:
 
     rows, results = [], {}
     for cot_format in args.formats:
+        runs = {path: [] for path in PATHS}
+        for round_ in range(args.rounds):  # interleaved, so a slow spell of the machine hits every path
+            for path in PATHS:
+                result = run_child(args.dataset, cot_format, path, args.steps, args.batch_size)
+                runs[path].append(result)
+                print(f"{cot_format:8s} round {round_ + 1} {path:10s} {result['s_per_step']:.3f} s/step")
         for path in PATHS:
-            result = run_child(args.dataset, cot_format, path, args.steps, args.batch_size)
-            results[cot_format, path] = result
-            print(f"{cot_format:8s} {path:6s} {args.batch_size / result['s_per_step']:.1f} samples/s")
-        before, after = results[cot_format, "before"], results[cot_format, "after"]
-        targets = sum(after["targets"]) / len(after["targets"])
-        for path, result in (("before (logits everywhere)", before), ("after (supervised only)", after)):
+            seconds = sorted(run["s_per_step"] for run in runs[path])
+            median = seconds[len(seconds) // 2]
+            peak = max(run["peak_mib"] for run in runs[path])
             rows.append(
-                f"| {cot_format} | {path} | {result['s_per_step']:.3f} | "
-                f"{args.batch_size / result['s_per_step']:.1f} | {result['peak_mib']:.0f} |"
+                f"| {cot_format} | {LABELS[path]} | {median:.3f} ({seconds[0]:.3f}-{seconds[-1]:.3f}) | "
+                f"{args.batch_size / median:.1f} | {peak:.0f} |"
             )
-        speedup = before["s_per_step"] / after["s_per_step"]
-        rows.append(f"| {cot_format} | **speed-up** | | **{speedup:.2f}x** | |")
-        results[cot_format, "targets"] = targets
+            results[cot_format, path] = median
+        speedup = results[cot_format, "everywhere"] / results[cot_format, "chunked"]
+        rows.append(f"| {cot_format} | **speed-up, before -> after** | | **{speedup:.2f}x** | |")
+        targets = [t for run in runs["chunked"] for t in run["targets"]]
+        results[cot_format, "targets"] = sum(targets) / len(targets)
 
-    emma_targets = results.get(("emma_x", "targets"), 125.0)
-    full, sparse = head_memory_gib(16, 430), head_memory_gib(16, round(emma_targets))
+    emma_targets = round(results.get(("emma_x", "targets"), 125.0))
+    plain, chunked = head_memory_gib(16, emma_targets, 10), head_memory_gib(16, emma_targets, 4)
     section = "\n".join(
         [
             "## Training step (`scripts/bench_train.py`)",
             "",
             f"- date: {dt.date.today()}; machine: {machine()}",
-            f"- command: `python scripts/bench_train.py --steps {args.steps} --batch-size {args.batch_size}`",
+            f"- command: `python scripts/bench_train.py --dataset {args.dataset} --steps {args.steps} "
+            f"--rounds {args.rounds} --batch-size {args.batch_size}`",
             f"- workload: tiny backbone, float32, batch {args.batch_size} from `{args.dataset}` (PNG frames, "
             "`num_workers=0`); per step: fetch + collate, Emma preprocessor, forward, backward, AdamW; "
-            f"mean of {args.steps} steps after 2 warm-up steps, each path in its own process",
+            f"mean of {args.steps} steps after 2 warm-up steps, each path in its own process; "
+            f"{args.rounds} rounds of the paths in turn, the median (min-max) of the rounds",
             "",
-            "| format | LM head | s/step | samples/s | peak RSS (MiB) |",
+            "| format | LM head's loss | s/step, median (min-max) | samples/s | peak RSS (MiB) |",
             "|---|---|---|---|---|",
             *rows,
             "",
-            f"Emma-X targets: {emma_targets:.0f} supervised tokens per sample here. For the 7B (bf16, B=16, "
-            f"L about 430 positions with the patches) the loss's logits activations (bf16 logits, their "
-            f"float32 copy and log-softmax) shrink from {full:.2f} GiB to {sparse:.2f} GiB at "
-            f"{emma_targets:.0f} targets per row (Emma-X), and to {head_memory_gib(16, 8):.3f} GiB at 8 "
-            "(OpenVLA's 7 actions + EOS); their gradients in the backward pass shrink alike.",
+            f"Emma-X targets: {emma_targets} supervised tokens per sample here. For the 7B (bf16, B=16, L "
+            f"about 430 positions with the patches) the loss's activations kept for the backward pass are "
+            f"{head_memory_gib(16, 430, 10):.2f} GiB with logits everywhere (bf16 logits, their float32 copy "
+            f"and log-softmax), {plain:.2f} GiB at the supervised rows ({emma_targets} a row, Emma-X; "
+            f"{head_memory_gib(16, 8, 10):.3f} GiB at OpenVLA's 8) and {chunked:.2f} GiB with the chunked "
+            "loss (the float32 softmax of the supervised rows only); the logits are computed "
+            f"{head_loss.CHUNK_BYTES / 2**20:.0f} MiB at a time.",
         ]
     )
     publish(section, "bench_train", record=not args.no_record)

@@ -235,23 +235,6 @@ class OpenVLAModel(nn.Module):
             use_cache=False,
         ).last_hidden_state
 
-    def logits_at(
-        self,
-        input_ids: torch.Tensor,
-        pixel_values: torch.Tensor,
-        attention_mask: torch.Tensor,
-        selected: torch.Tensor,
-    ) -> torch.Tensor:
-        """Multimodal forward that applies the LM head only at the `selected` [B, L + 256] positions:
-        logits [N, V] for the N selected positions, in row-major order.
-
-        Training supervises only the target tokens (~125 of ~410 positions for Emma-X, 8 for OpenVLA's
-        actions), and the head (hidden x 32064) costs more than the whole tiny decoder, so evaluating it at
-        every position dominated a training step.
-        """
-        hidden = self.hidden_states(input_ids, pixel_values, attention_mask)  # [B, L + P, H]
-        return self.language_model.get_output_embeddings()(hidden[selected])  # [N, V]
-
     # --- construction, loading, saving ------------------------------------------------------------------
 
     @classmethod

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import pytest
 import torch
-import torch.nn.functional as F
 from lerobot.policies.factory import make_policy
 from policy_fixtures import raw_batch, tiny_config, training_dataset
 from test_lerobot_train import LOSS, lerobot_train
 
 from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma.model.head_loss import HeadLoss
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.processor_emma import ACTION_MASK, LABELS, make_emma_pre_post_processors
 from lerobot_emma.reasoning.cot import parse_generated
@@ -77,14 +77,16 @@ def test_action_l1_is_zero_for_perfect_predictions(chunked):
     targets, is_action = batch[LABELS][:, 1:], batch[ACTION_MASK][:, 1:]
     trained = targets != IGNORE_INDEX
     targets, is_action = targets[trained], is_action[trained]  # the N supervised tokens
-    perfect = F.one_hot(targets, policy.model.vocab_size).float()
-    zeros = torch.zeros(targets.shape)
-    stats = policy._split_stats(zeros, perfect, targets, is_action)
+    stats = policy._split_stats(scores_of(targets, targets, is_action), targets, is_action)
     assert stats["action_l1"] == 0 and stats["action_accuracy"] == 1
     shifted = torch.where(is_action, (targets + 40).clamp(max=policy.action_tokenizer.last_id), targets)
-    wrong = F.one_hot(shifted, policy.model.vocab_size).float()
-    stats = policy._split_stats(zeros, wrong, targets, is_action)
-    assert stats["action_l1"] > 0.1
+    stats = policy._split_stats(scores_of(shifted, targets, is_action), targets, is_action)
+    assert stats["action_l1"] > 0.1 and stats["action_accuracy"] < 1
+
+
+def scores_of(predicted: torch.Tensor, targets: torch.Tensor, is_action: torch.Tensor) -> HeadLoss:
+    """What the head's loss reports for a model that predicts the ids `predicted` (zero losses)."""
+    return HeadLoss(torch.zeros(targets.shape), predicted == targets, predicted[is_action])
 
 
 def test_lerobot_train_with_chunk_size(emma_dataset_root: Path, shared_dir: Path, tmp_path: Path):

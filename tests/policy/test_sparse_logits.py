@@ -1,4 +1,4 @@
-"""The loss at the supervised positions only equals the full-logits loss: values, stats, gradients."""
+"""The chunked loss at the supervised positions equals the full-logits loss: values, stats, gradients."""
 
 from __future__ import annotations
 
@@ -112,3 +112,15 @@ def test_per_sample_losses_match(emma_dataset: LeRobotDataset, llama2_tokenizer_
     trained = targets != IGNORE_INDEX
     expected = (token_loss * trained).sum(1) / trained.sum(1)
     torch.testing.assert_close(per_sample, expected, rtol=TOLERANCE, atol=0)
+
+
+def test_an_adapted_lm_head_is_refused(emma_dataset: LeRobotDataset, llama2_tokenizer_model):
+    """The chunked loss reads the head's weight itself: a head that is not a bias-free nn.Linear (an
+    adapter on it, say) would be silently bypassed, so the forward says so instead."""
+    config = tiny_config(llama2_tokenizer_model)
+    policy = make_policy(config, ds_meta=emma_dataset.meta)
+    pre, _ = make_emma_pre_post_processors(config, dataset_stats=emma_dataset.meta.stats)
+    head = policy.model.language_model.lm_head
+    policy.model.language_model.lm_head = torch.nn.Sequential(head)
+    with pytest.raises(TypeError, match=r"bias-free nn\.Linear, got Sequential"):
+        policy.forward(pre(raw_batch(emma_dataset, [0])))
