@@ -93,8 +93,9 @@ class _LinearCrossEntropy(torch.autograd.Function):
         start = 0
         for softmax in chunks:
             stop = start + len(softmax)
-            # d loss / d z = softmax - onehot: the one-hot subtracted in place (before the matmuls, where
-            # p_t - 1 is exact), so a second backward through the graph fails with autograd's in-place error
+            # d loss / d z = softmax - onehot, the one-hot subtracted before the matmuls (subtracting W[t]
+            # after them cancels where p_t is near 1) and in place: a second backward through the graph
+            # fails with autograd's in-place error
             at_targets = (torch.arange(stop - start, device=softmax.device), targets[start:stop])
             softmax[at_targets] -= 1
             if need_hidden:  # in the head's dtype (`.to` is a no-op for a float32 head)
