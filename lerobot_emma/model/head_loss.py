@@ -87,9 +87,10 @@ class _LinearCrossEntropy(torch.autograd.Function):
     def backward(ctx, grad_loss, _correct, _predicted):
         hidden, weight, targets, *chunks = ctx.saved_tensors
         need_hidden, need_weight = ctx.needs_input_grad[:2]
-        scaled = hidden.float() * grad_loss[:, None]  # g h [N, H], float32 as the softmax
         grad_hidden = torch.empty_like(hidden) if need_hidden else None
         grad_weight = torch.zeros_like(weight, dtype=torch.float32) if need_weight else None
+        if need_weight:
+            scaled = hidden.float() * grad_loss[:, None]  # g h [N, H], float32 as the softmax
         start = 0
         for softmax in chunks:
             stop = start + len(softmax)
