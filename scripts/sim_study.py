@@ -11,7 +11,9 @@
 Stages, each a real command run as a user would, each skipped when its output exists (rerunning resumes):
 1. `emma-record-expert`: `--demos-per-layout` scripted-expert demos of each training layout, the
    expert's waits dropped (`--drop_noops`) and, on the repeats, perturbed starts (`--start_offset`,
-   `--start_yaw`) and DART noise on the executed moves (`--action_noise`). Frames are written as PNG,
+   `--start_yaw`) and DART noise on the executed moves (`--action_noise`), cut into segments at the
+   expert's phases (`--segments phases`: HDBSCAN labels near-identical first frames "reach" on some layouts
+   and "grasp" on others, docs/simulation.md item 19). Frames are written as PNG,
    not video: training then sees exactly the pixels the live env renders, where video compression would
    shift every pixel a little (and decoding costs time). With `--replay-actions grid` (the default) the
    same demos are recorded again with their frames replayed as a policy on the action-token grid sends
@@ -197,6 +199,7 @@ class Study:
             f"--action_noise={self.args.action_noise}",
             f"--start_offset={self.args.start_offset}",
             f"--start_yaw={self.args.start_yaw}",
+            f"--dataset.segments={self.args.segments}",
             f"--dataset.root={root}",
             f"--dataset.repo_id={REPO_ID}",
             "--dataset.use_videos=false",
@@ -505,6 +508,13 @@ def main() -> int:
     add("--start-offset", type=float, default=0.0, help="the repeats start up to this far (m) off home")
     add("--start-yaw", type=float, default=0.0, help="... and turned by up to this (rad)")
     add("--action-noise", type=float, default=0.0, help="DART noise std (m) on the repeats' moves")
+    add(
+        "--segments",
+        default="phases",
+        choices=["phases", "hdbscan"],
+        help="emma-record-expert --dataset.segments: the expert's phases, or HDBSCAN on the pose (the "
+        "paper's, which cuts these short demos inconsistently; see docs/simulation.md)",
+    )
     add(
         "--replay-actions",
         default="grid",

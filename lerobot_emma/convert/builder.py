@@ -98,6 +98,10 @@ class BuildConfig:
     action_mode: str = "raw"
     # Label settings: segmentation preset (`paper` or `emma_x_release`) and motion-plan wording.
     preset: str = "paper"
+    # What cuts the segments besides the gripper: `hdbscan` (the preset's clusters of the end-effector pose)
+    # or `phases`, the recording's own phase per frame (`emma-record-expert`'s scripted demos, whose 1-6
+    # frames a phase HDBSCAN does not cut the same way twice). An episode without phases is skipped.
+    segments: str = "hdbscan"
     motion_style: str = "emma_x"
     # Skip episodes without a language instruction (Emma's prompt needs one).
     skip_no_instruction: bool = True
@@ -142,6 +146,8 @@ class BuildConfig:
             raise ValueError(f"source must be 'rlds' or 'raw', got {self.source!r}")
         if self.action_mode not in ("raw", "relabelled"):
             raise ValueError(f"action_mode must be 'raw' or 'relabelled', got {self.action_mode!r}")
+        if self.segments not in ("hdbscan", "phases"):
+            raise ValueError(f"segments must be 'hdbscan' or 'phases', got {self.segments!r}")
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard_index must be in [0, {self.num_shards}), got {self.shard_index}")
         if self.episodes_per_part < 1:
@@ -308,7 +314,7 @@ def _settings(cfg: BuildConfig) -> EpisodeSettings:
         image_size=cfg.image_size,
         action_mode=cfg.action_mode,
         skip_no_instruction=cfg.skip_no_instruction,
-        labels=LabelConfig.preset(cfg.preset, motion_style=cfg.motion_style),  # type: ignore[arg-type]
+        labels=LabelConfig.preset(cfg.preset, cfg.motion_style, source=cfg.segments),  # type: ignore[arg-type]
     )
 
 
@@ -363,7 +369,7 @@ def provenance(cfg: BuildConfig, source: EpisodeSource | None = None) -> dict:
         settings["data_dir"] = str(cfg.data_dir or bridge_rlds_sample_dir())
     else:
         settings = dict(source.settings)
-    keys = ("cameras", "image_size", "action_mode", "preset", "motion_style", "num_shards")
+    keys = ("cameras", "image_size", "action_mode", "preset", "segments", "motion_style", "num_shards")
     settings.update({key: getattr(cfg, key) for key in keys})
     settings["annotator"] = (
         f"{cfg.annotator.backend} ({cfg.annotator.model_name})"

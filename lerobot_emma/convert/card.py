@@ -11,6 +11,7 @@ from lerobot_emma import schema
 
 LICENSE = "cc-by-4.0"  # BridgeData V2
 TAGS = ["emma-x", "bridge", "widowx", "chain-of-thought", "lerobot_emma"]
+SEGMENTS = {"hdbscan": "HDBSCAN on end-effector motion", "phases": "the recording's own phases"}
 _BRIDGE_BIBTEX = """@inproceedings{walke2023bridgedata,
   title={BridgeData V2: A Dataset for Robot Learning at Scale},
   author={Walke, Homer and Black, Kevin and Lee, Abraham and Kim, Moo Jin and Du, Max and
@@ -37,11 +38,12 @@ def description(provenance: dict) -> str:
         for name, (spec, meaning) in schema.EMMA_FEATURES.items()
     )
     origin = provenance.get("origin", "BridgeData V2 (WidowX 250, 5 Hz)")  # a source may say what it is
+    segments = SEGMENTS[provenance.get("segments", "hdbscan")]
     return (
         f"{origin} converted to LeRobotDataset v3 by "
         "`lerobot_emma` with the hierarchical labels Emma-X trains on: trajectory "
-        "segments (HDBSCAN on end-effector motion + gripper breakpoints), look-ahead targets (first frame of "
-        "the next segment) and a 3-D motion plan in words from each frame to its look-ahead frame.\n\n"
+        f"segments ({segments} + gripper breakpoints), look-ahead targets (first frame of the next segment) "
+        "and a 3-D motion plan in words from each frame to its look-ahead frame.\n\n"
         f"### Conversion\n\n{settings}\n\n"
         "### Emma columns\n\n| column | dtype | shape | meaning |\n|---|---|---|---|\n"
         f"{columns}\n\n"

@@ -97,8 +97,12 @@ def prepare(candidate: EpisodeCandidate, settings: EpisodeSettings) -> PreparedE
         images = camera_frames(episode, settings.cameras, settings.image_size)
     except ValueError as error:
         raise SkipEpisode("missing images", f"{episode.key}: {error}") from error
+    if settings.labels.segmentation.source == "phases" and episode.phases is None:
+        raise SkipEpisode("no phases", f"{episode.key}: segments=phases needs a recording with phases")
     try:
-        labels = label_trajectory(episode.states, episode.actions, config=settings.labels)
+        labels = label_trajectory(
+            episode.states, episode.actions, config=settings.labels, phases=episode.phases
+        )
     except ValueError as error:  # NaN/inf, wrong shapes, length mismatch
         raise SkipEpisode("invalid trajectory", f"{episode.key}: {error}") from error
     return PreparedEpisode(candidate, episode, labels, images)

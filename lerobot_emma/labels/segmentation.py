@@ -14,6 +14,10 @@ A segment ends wherever the (noise-filled) cluster label or the binarised grippe
 combines them as `label * 100 + first frame of the gripper run`, which differs from this only when both
 change at once across a gripper run of 100+ frames.)
 
+With `source="phases"` the trajectory's own phase per frame (a scripted expert's approach, descend, grasp,
+...) replaces the clusters: a scripted demo has 1-6 frames a phase once its waits are dropped, too few for
+HDBSCAN to cut near-identical demos the same way (it merges the reach into the grasp on some, not others).
+
 HDBSCAN runs on a precomputed distance matrix with the `hdbscan` package's compiled tree stages on a
 spanning tree built as scikit-learn builds it, and `min_samples` counts the point itself as in
 scikit-learn, which the release used.
@@ -21,6 +25,7 @@ scikit-learn, which the release used.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -37,6 +42,9 @@ NOISE = -1
 class SegmentationConfig:
     """How a trajectory is cut into segments. Field defaults are the `paper` preset."""
 
+    # What cuts the trajectory besides the gripper: `hdbscan` clusters of the pose (the fields below), or
+    # `phases`, the trajectory's own phase per frame (`Episode.phases`, from a scripted expert).
+    source: Literal["hdbscan", "phases"] = "hdbscan"
     # Pose distance: `split` = ||Δxyz|| + rotation_weight * ||Δrpy|| (paper), `joint` = Euclidean norm of
     # the 6-D pose difference (release; rotation_weight is then unused).
     pose_metric: Literal["split", "joint"] = "split"
@@ -67,6 +75,8 @@ class SegmentationConfig:
     still_tolerance: float = 1e-9
 
     def __post_init__(self) -> None:
+        if self.source not in ("hdbscan", "phases"):
+            raise ValueError(f"segmentation source must be 'hdbscan' or 'phases', got {self.source!r}")
         if self.min_cluster_size < 2:
             raise ValueError(f"min_cluster_size must be >= 2, got {self.min_cluster_size}")
         if self.min_samples is not None and self.min_samples < 1:
@@ -171,27 +181,47 @@ def segment_trajectory(
     actions: np.ndarray,
     config: SegmentationConfig,
     frames: np.ndarray | None = None,
+    phases: Sequence[str] | None = None,
 ) -> np.ndarray:
     """Segment ids (T,) int64, contiguous from 0 and non-decreasing in time, for validated inputs.
 
-    `frames` is the time coordinate in frames (default 0..T-1; fractional when timestamps are irregular).
+    `frames` is the time coordinate in frames (default 0..T-1; fractional when timestamps are irregular);
+    `phases` the phase of each frame, which `source="phases"` needs.
     """
     length = len(states)
-    if length < config.min_cluster_size:
+    if config.source == "phases":
+        motion_labels = phase_labels(phases, length)
+    elif length < config.min_cluster_size:
         return np.zeros(length, dtype=np.int64)
-    if frames is None:
-        frames = np.arange(length, dtype=np.float64)
-    pose_range = np.ptp(states[:, :6], axis=0).max()
-    if pose_range <= config.still_tolerance:
-        pose_labels = np.zeros(length, dtype=np.int64)
     else:
-        distance = pose_distance_matrix(states, frames, config)
-        pose_labels = fill_noise(cluster_labels(distance, config), config.leading_noise)
+        motion_labels = pose_labels(states, config, frames)
     if config.gripper_breaks == "none":
-        return renumber_by_change(pose_labels)
+        return renumber_by_change(motion_labels)
     signal = states[:, 6] if config.gripper_breaks == "state" else actions[:, 6]
     gripper = binarize_gripper(signal, config.gripper_closed_below, config.gripper_open_above)
-    return renumber_by_change(pose_labels, gripper)
+    return renumber_by_change(motion_labels, gripper)
+
+
+def pose_labels(states: np.ndarray, config: SegmentationConfig, frames: np.ndarray | None) -> np.ndarray:
+    """HDBSCAN's clusters of the poses, noise filled; one cluster for a pose that does not move."""
+    if np.ptp(states[:, :6], axis=0).max() <= config.still_tolerance:
+        return np.zeros(len(states), dtype=np.int64)
+    if frames is None:
+        frames = np.arange(len(states), dtype=np.float64)
+    distance = pose_distance_matrix(states, frames, config)
+    return fill_noise(cluster_labels(distance, config), config.leading_noise)
+
+
+def phase_labels(phases: Sequence[str] | None, length: int) -> np.ndarray:
+    """A label per frame that changes where the phase does."""
+    if phases is None:
+        raise ValueError(
+            "segmentation source 'phases' needs the phase of every frame (emma-record-expert's demos carry "
+            "them); this trajectory has none: use source 'hdbscan'"
+        )
+    if len(phases) != length:
+        raise ValueError(f"{len(phases)} phases for {length} frames")
+    return renumber_by_change(np.asarray(phases, dtype=str))
 
 
 def lookahead_indices(segment_ids: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ import multiprocessing
 import multiprocessing.pool
 import warnings
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
 from multiprocessing.pool import AsyncResult
@@ -36,8 +36,9 @@ class LabelConfig:
     motion_style: MotionStyle = "emma_x"
 
     @classmethod
-    def preset(cls, name: str, motion_style: MotionStyle = "emma_x") -> LabelConfig:
-        return cls(segmentation=segmentation_preset(name), motion_style=motion_style)
+    def preset(cls, name: str, motion_style: MotionStyle = "emma_x", **segmentation: object) -> LabelConfig:
+        """A segmentation preset, some of its fields replaced (`source="phases"`, say)."""
+        return cls(segmentation=segmentation_preset(name, **segmentation), motion_style=motion_style)
 
 
 @dataclass(frozen=True)
@@ -74,14 +75,16 @@ def label_trajectory(
     actions: np.ndarray,
     timestamps: np.ndarray | None = None,
     config: LabelConfig | None = None,
+    phases: Sequence[str] | None = None,
 ) -> TrajectoryLabels:
     """Label one trajectory: states (T, 7) end-effector [xyz, rpy, gripper], actions (T, 7), optional
-    timestamps (T,) in seconds. Raises `ValueError` naming the problem for malformed input."""
+    timestamps (T,) in seconds and phases (T,) (for `SegmentationConfig.source="phases"`). Raises
+    `ValueError` naming the problem for malformed input."""
     config = config or LabelConfig()
     states = check_array("states", states, STATE_DIM)
     actions = check_array("actions", actions, ACTION_DIM, length=len(states))
     frames = _time_in_frames(timestamps, len(states))
-    segment_ids = segment_trajectory(states, actions, config.segmentation, frames)
+    segment_ids = segment_trajectory(states, actions, config.segmentation, frames, phases)
     lookahead = lookahead_indices(segment_ids)
     gripper_open = binarize_gripper(actions[:, 6])  # Bridge's rule for the continuous gripper action
     motion = motion_vectors(states, gripper_open, lookahead, config.motion_style)
