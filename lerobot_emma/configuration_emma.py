@@ -139,6 +139,11 @@ class EmmaConfig(PreTrainedConfig):
     # instead of keeping them (`OpenVLAModel.set_gradient_checkpointing`), for the 7B on a GPU: activation
     # memory for compute. Same loss and gradients; `scripts/bench_checkpointing.py` measures both.
     gradient_checkpointing: bool = False
+    # On CPU: keep freed memory in the process for reuse (glibc's `mallopt`, process-wide, set when the policy
+    # is built; `lerobot_emma.cpu_memory`). Every training step frees and reallocates the same large
+    # tensors; without it they come back as fresh pages the kernel must fault in and zero, every step. The
+    # process then keeps its peak heap. False leaves the C allocator as it is.
+    keep_freed_memory: bool = True
     # Images are fed as-is (the processor resizes/normalises like OpenVLA); state and action use q01/q99
     # bounds, i.e. OpenVLA's BOUNDS_Q99.
     normalization_mapping: dict[str, NormalizationMode] = field(

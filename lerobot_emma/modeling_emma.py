@@ -45,6 +45,7 @@ from torch import Tensor, nn
 
 from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
+from lerobot_emma.cpu_memory import keep_freed_memory
 from lerobot_emma.model.configuration import OpenVLAConfig
 from lerobot_emma.model.head_loss import HeadLoss, linear_cross_entropy
 from lerobot_emma.model.modeling import IGNORE_INDEX, OpenVLAModel
@@ -143,6 +144,8 @@ class EmmaPolicy(PreTrainedPolicy):
         self.last_refreshed: list[bool] = []  # whether the last step's reasoning was generated on its frame
         self.last_staleness: list[int | None] = []  # how many steps old it was (None: no reasoning)
         self._rows: list[RowState] = []  # per batch row: kept reasoning, staleness, queue, pending answer
+        if config.keep_freed_memory and config.device == "cpu":
+            keep_freed_memory()
         if not defer_backbone:
             self._set_backbone(build_backbone(config))
 

@@ -1,6 +1,7 @@
-"""Benchmark: the tiny `lerobot-train` step with the LM head's loss computed three ways, in samples/s and
-peak RSS: logits at every position (before), materialised logits at the supervised positions only, and the
-chunked loss at the supervised positions that training uses (after).
+"""Benchmark: the tiny `lerobot-train` step in samples/s and peak RSS, before and after issue 13's changes:
+logits at every position with the C allocator as it is (before), materialised logits at the supervised
+positions only, the chunked loss at the supervised positions that training uses, and that with freed
+memory kept for reuse (`--policy.keep_freed_memory`, the default: after).
 
     python scripts/bench_train.py [--dataset outputs/sim_study/demos] [--steps 20] [--rounds 3]
                                   [--batch-size 8] [--formats emma_x openvla] [--no-record]
@@ -12,7 +13,8 @@ percent between minutes. A run times what
 preprocessor, forward, backward, AdamW, after two warm-up steps. The first two replace
 `EmmaPolicy._head_loss` by plain autograd ops on [N, V] logits: the head applied everywhere and the
 supervised rows picked afterwards (the former full-logits loss), or applied to the supervised rows, then
-`F.cross_entropy`; all three give the same loss and gradients up to float rounding. The dataset
+`F.cross_entropy`; all give the same loss and gradients up to float rounding. Only the last keeps freed
+memory (`lerobot_emma.cpu_memory`), so the third against the fourth is the allocator's share. The dataset
 defaults to the sim study's demos (`make sim-study` records them); any Emma dataset works. Rewrites the
 `bench_train` section of docs/benchmarks.md.
 """
@@ -30,11 +32,18 @@ from benchlib import machine, publish
 
 from lerobot_emma.model import head_loss
 
-PATHS = ("everywhere", "supervised", "chunked")
+# path -> (how the LM head's loss is computed, whether freed memory is kept)
+PATHS = {
+    "everywhere": ("everywhere", False),
+    "supervised": ("supervised", False),
+    "chunked": ("chunked", False),
+    "kept": ("chunked", True),
+}
 LABELS = {
     "everywhere": "before: logits everywhere",
     "supervised": "logits at the supervised rows",
-    "chunked": "after: chunked loss at the supervised rows",
+    "chunked": "chunked loss at the supervised rows",
+    "kept": "after: chunked loss, freed memory kept",
 }
 
 
@@ -68,11 +77,14 @@ def measure(dataset: str, cot_format: str, path: str, steps: int, batch_size: in
     from lerobot_emma.modeling_emma import EmmaPolicy
     from lerobot_emma.processor_emma import INPUT_IDS, LABELS, make_emma_pre_post_processors
 
-    if path != "chunked":
-        EmmaPolicy._head_loss = materialised_head_loss(everywhere=path == "everywhere")
+    head, keep_memory = PATHS[path]
+    if head != "chunked":
+        EmmaPolicy._head_loss = materialised_head_loss(everywhere=head == "everywhere")
     torch.manual_seed(0)
     data = LeRobotDataset("local/bench", root=dataset)
-    config = EmmaConfig(backbone="tiny", device="cpu", dtype="float32", cot_format=cot_format)
+    config = EmmaConfig(
+        backbone="tiny", device="cpu", dtype="float32", cot_format=cot_format, keep_freed_memory=keep_memory
+    )
     policy = make_policy(config, ds_meta=data.meta)
     pre, _ = make_emma_pre_post_processors(config, dataset_stats=data.meta.stats)
     loader = torch.utils.data.DataLoader(
@@ -142,9 +154,9 @@ def main() -> int:
                 f"{args.batch_size / median:.1f} | {peak:.0f} |"
             )
             results[cot_format, path] = median
-        speedup = results[cot_format, "everywhere"] / results[cot_format, "chunked"]
+        speedup = results[cot_format, "everywhere"] / results[cot_format, "kept"]
         rows.append(f"| {cot_format} | **speed-up, before -> after** | | **{speedup:.2f}x** | |")
-        targets = [t for run in runs["chunked"] for t in run["targets"]]
+        targets = [t for run in runs["kept"] for t in run["targets"]]
         results[cot_format, "targets"] = sum(targets) / len(targets)
 
     emma_targets = round(results.get(("emma_x", "targets"), 125.0))

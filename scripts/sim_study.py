@@ -61,6 +61,7 @@ from lerobot_emma.progress import progress
 from lerobot_emma.reasoning.cot import ACTION_DIM
 
 REPO_ID = "local/sim_study"
+SEGMENT_SOURCES = {"phases": "the expert's phases", "hdbscan": "HDBSCAN on the pose"}
 IMG = DOC.parent / "img" / "sim_study.png"
 # variant -> its lerobot-train policy flags
 VARIANTS = {
@@ -511,7 +512,7 @@ def main() -> int:
     add(
         "--segments",
         default="phases",
-        choices=["phases", "hdbscan"],
+        choices=list(SEGMENT_SOURCES),
         help="emma-record-expert --dataset.segments: the expert's phases, or HDBSCAN on the pose (the "
         "paper's, which cuts these short demos inconsistently; see docs/simulation.md)",
     )
@@ -628,7 +629,8 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"- task `{args.task}`; layouts: {sets}; {args.demos_per_layout} demos per training layout "
         "(no-op frames dropped, the rest replayed without the waits; DART noise std "
         f"{args.action_noise} m on the repeats; the repeats start up to {args.start_offset} m and "
-        f"{args.start_yaw} rad off the home pose), PNG frames; actions scaled by {args.action_normalization}",
+        f"{args.start_yaw} rad off the home pose), PNG frames; segments from "
+        f"{SEGMENT_SOURCES[args.segments]}; actions scaled by {args.action_normalization}",
         f"- training: `lerobot-train`, backbone `{args.backbone}`{layers} ({args.dtype}, lora_rank "
         f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
         "after "

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 from lerobot.datasets import LeRobotDataset
 from policy_fixtures import run_module
 
@@ -61,6 +63,33 @@ def test_an_episode_source_goes_through_the_builder_stages(tmp_path: Path):
     assert report["gripper_notes"] == {KNOWN_TRACK: 2}
     assert report["settings"]["origin"] == "synthetic rollouts"
     assert (tmp_path / "ds" / "README.md").read_text().count("synthetic rollouts converted") == 1
+
+
+def test_segments_from_the_phases_and_an_episode_without_them_skipped(tmp_path: Path):
+    """`--dataset.segments=phases`: the segment column changes exactly where the phase (or gripper) does,
+    and an episode that carries no phases is skipped and reported rather than cut some other way."""
+
+    def without_phases(_decode: bool) -> Episode:
+        return replace(_episode(2), phases=None)
+
+    def candidates():
+        yield EpisodeCandidate(0, "seed 0", lambda _decode: _episode(0, length=16))
+        yield EpisodeCandidate(1, "seed 1", without_phases)
+
+    cfg = BuildConfig(root=tmp_path / "ds", repo_id=REPO_ID, use_videos=False, segments="phases")
+    summary = build(cfg, EpisodeSource(candidates=candidates, settings={"origin": "synthetic rollouts"}))
+    assert summary.converted == 1
+    assert [item["category"] for item in summary.skipped] == ["no phases"]
+    columns = _columns(tmp_path / "ds")
+    assert columns[schema.SEGMENT_INDEX].ravel().tolist() == [0] * 8 + [1] * 8  # approach, then lift
+    report = json.loads((tmp_path / "ds" / "emma_build_report.json").read_text())
+    assert report["settings"]["segments"] == "phases"
+    assert "segments (the recording's own phases + gripper" in (tmp_path / "ds" / "README.md").read_text()
+
+
+def test_build_config_rejects_an_unknown_segment_source(tmp_path: Path):
+    with pytest.raises(ValueError, match="segments must be 'hdbscan' or 'phases'"):
+        BuildConfig(root=tmp_path, repo_id=REPO_ID, segments="clusters")
 
 
 def _columns(root: Path) -> dict[str, np.ndarray]:

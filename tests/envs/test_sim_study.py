@@ -43,9 +43,16 @@ def _study(out: Path, shared_dir: Path) -> str:
 
 
 def _frames(root: Path) -> dict[str, np.ndarray]:
-    """A recorded dataset's actions, states and ECoT move reasons, frame by frame."""
+    """A recorded dataset's actions, states, labels and expert phases, frame by frame."""
     tables = [pq.read_table(path) for path in sorted((root / "data").rglob("*.parquet"))]
-    columns = ("action", "observation.state", "observation.ecot.move_reason")
+    columns = (
+        "action",
+        "observation.state",
+        "observation.ecot.move_reason",
+        "observation.emma.segment_index",
+        "observation.emma.subtask",
+        "provenance.phase",
+    )
     return {key: np.array([row for t in tables for row in t.column(key).to_pylist()]) for key in columns}
 
 
@@ -97,6 +104,10 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     move_reasons = _frames(out / "demos")["observation.ecot.move_reason"]
     assert all(reason.startswith("to ") for reason in move_reasons)  # ECoT's MOVE REASONING, heuristic
     expert, on_grid = (_frames(out / folder) for folder in ("demos_expert", "demos"))
+    phase_changes = on_grid["provenance.phase"][1:] != on_grid["provenance.phase"][:-1]
+    new_segments = np.diff(on_grid["observation.emma.segment_index"]) > 0
+    assert phase_changes.any() and (new_segments[phase_changes]).all()  # --segments phases, the default
+    assert on_grid["observation.emma.subtask"][0] == "reach the carrot"
     np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
     assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
     assert "| emma_x | held-out | 0/1 (0%) |" in log

@@ -173,7 +173,31 @@ def test_gripper_binarisation_follows_bridge_rule():
     assert binarize_gripper(np.array([0.9, 0.7, 0.85]), 0.8, 0.8).tolist() == [1, 0, 1]
 
 
+def test_phases_cut_where_the_phase_or_the_gripper_changes():
+    """The expert's phases replace HDBSCAN's clusters; a phase that recurs is a new segment, and the
+    gripper's breakpoints still apply (here one inside the lift)."""
+    phases = ["approach"] * 3 + ["descend"] * 2 + ["grasp"] + ["lift"] * 3 + ["move", "hold", "move"]
+    states = np.zeros((len(phases), 7), dtype=np.float32)  # the pose plays no part
+    states[:, 6] = [1.0] * 7 + [0.5] * 2 + [0.4] * 3  # reads closed from the lift's second frame
+    config = segmentation_preset("paper", source="phases")
+    ids = segment_trajectory(states, np.zeros_like(states), config, phases=phases)
+    assert ids.tolist() == [0, 0, 0, 1, 1, 2, 3, 4, 4, 5, 6, 7]
+    short = segment_trajectory(states[:2], states[:2], config, phases=phases[:2])  # shorter than a cluster
+    assert short.tolist() == [0, 0]
+
+
+def test_phases_are_required_and_must_match_the_frames():
+    states = np.zeros((4, 7), dtype=np.float32)
+    config = segmentation_preset("paper", source="phases")
+    with pytest.raises(ValueError, match="needs the phase of every frame"):
+        segment_trajectory(states, states, config)
+    with pytest.raises(ValueError, match="3 phases for 4 frames"):
+        segment_trajectory(states, states, config, phases=["approach"] * 3)
+
+
 def test_config_rejects_nonsense():
+    with pytest.raises(ValueError, match="segmentation source"):
+        SegmentationConfig(source="clusters")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="min_cluster_size"):
         SegmentationConfig(min_cluster_size=1)
     with pytest.raises(ValueError, match="unknown segmentation preset"):

@@ -1,0 +1,53 @@
+"""`keep_freed_memory`: a step that frees and reallocates the same large tensors reuses its pages."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma.cpu_memory import keep_freed_memory
+
+# A step's worth of the LM head's softmax chunks (8 x 16 MiB), freed and allocated again; the page
+# faults of the third round.
+ROUNDS = """
+import resource, sys, torch
+from lerobot_emma.cpu_memory import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+for round_ in range(3):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    chunks = [torch.ones(4 * 2**20) for _ in range(8)]
+    del chunks
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _faults(mode: str) -> int:
+    result = subprocess.run([sys.executable, "-c", ROUNDS, mode], capture_output=True, text=True, check=True)
+    return int(result.stdout.split()[-1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_reallocated_chunks_fault_in_fresh_pages_unless_freed_memory_is_kept():
+    pages = 8 * 16 * 2**20 // 4096
+    assert _faults("default") > pages // 2  # glibc gives the freed heap back and faults it in again
+    assert _faults("keep") < pages // 50
+
+
+def test_the_policy_keeps_freed_memory_on_cpu_only_when_asked(monkeypatch):
+    from lerobot_emma import modeling_emma
+
+    calls = []
+    monkeypatch.setattr(modeling_emma, "keep_freed_memory", lambda: calls.append(1) or True)
+    for keep, device in ((True, "cpu"), (False, "cpu"), (True, "meta")):
+        config = EmmaConfig(backbone="tiny", device="cpu", dtype="float32", keep_freed_memory=keep)
+        config.device = device  # as `lerobot-train` leaves it after picking the device
+        modeling_emma.EmmaPolicy(config, defer_backbone=True)
+    assert calls == [1]
+
+
+def test_keep_freed_memory_reports_whether_it_applied():
+    assert keep_freed_memory() is sys.platform.startswith("linux")
