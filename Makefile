@@ -76,7 +76,8 @@ bench-sim: install
 	$(PY) scripts/bench_expert.py
 
 # The training step with the LM head's loss three ways (logits everywhere, at the supervised rows, the
-# chunked loss training uses), and with gradient checkpointing off/on, on the sim study's demos.
+# chunked loss training uses), the last also with freed memory kept (the default), and with gradient
+# checkpointing off/on, on the sim study's demos.
 bench-train: install
 	$(PY) scripts/bench_train.py
 	$(PY) scripts/bench_checkpointing.py

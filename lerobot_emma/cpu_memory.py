@@ -3,7 +3,7 @@ step before.
 
 glibc hands out large blocks (128 KiB and up, the threshold moving with use) as fresh `mmap` pages and
 returns freed memory at the top of its heap to the kernel. A CPU training step allocates and frees the
-same large tensors every step (the LM head's softmax chunks: about 100 MiB a step for the tiny Emma-X),
+same large tensors every step (the LM head's softmax chunks: about 120 MiB a step for the tiny Emma-X),
 so each step faults in and zeroes tens of thousands of fresh pages. With blocks up to glibc's maximum
 mmap threshold (32 MiB on 64-bit) served from the heap and the heap never trimmed, the second step
 onwards reuses the first step's pages. The cost: the process keeps its peak heap.

@@ -10,31 +10,28 @@ import pytest
 from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.cpu_memory import keep_freed_memory
 
-# A step's worth of the LM head's softmax chunks (8 x 16 MiB), freed and allocated again; the page
-# faults of the third round.
+# Six steps' worth of the LM head's softmax chunks (8 x 16 MiB each), allocated and freed; the page faults
+# of the last three (glibc may still grow its heap by a chunk in the first steps).
 ROUNDS = """
-import resource, sys, torch
+import resource, torch
 from lerobot_emma.cpu_memory import keep_freed_memory
-if sys.argv[1] == "keep":
-    assert keep_freed_memory()
-for round_ in range(3):
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+assert keep_freed_memory()
+for round_ in range(6):
+    if round_ == 3:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     chunks = [torch.ones(4 * 2**20) for _ in range(8)]
     del chunks
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-def _faults(mode: str) -> int:
-    result = subprocess.run([sys.executable, "-c", ROUNDS, mode], capture_output=True, text=True, check=True)
-    return int(result.stdout.split()[-1])
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
-def test_reallocated_chunks_fault_in_fresh_pages_unless_freed_memory_is_kept():
-    pages = 8 * 16 * 2**20 // 4096
-    assert _faults("default") > pages // 2  # glibc gives the freed heap back and faults it in again
-    assert _faults("keep") < pages // 50
+def test_reallocated_chunks_reuse_their_pages_once_freed_memory_is_kept():
+    """In a fresh process. (With glibc's defaults the same rounds fault in nearly every page again in most
+    runs, but not in all, so that side is not asserted.)"""
+    result = subprocess.run([sys.executable, "-c", ROUNDS], capture_output=True, text=True, check=True)
+    pages = 3 * 8 * 16 * 2**20 // 4096  # three rounds of 8 chunks
+    assert int(result.stdout.split()[-1]) < pages // 6  # at most a chunk's pages a round
 
 
 def test_the_policy_keeps_freed_memory_on_cpu_only_when_asked(monkeypatch):
