@@ -45,6 +45,7 @@ from lerobot_emma.convert.frames import extra_features
 from lerobot_emma.episode import EpisodeCandidate, EpisodeSource
 from lerobot_emma.gripper import GripperLocatorConfig
 from lerobot_emma.labels import LabelConfig
+from lerobot_emma.labels.segmentation import SEGMENT_SOURCES
 from lerobot_emma.objects import ObjectDetectorConfig
 from lerobot_emma.paths import bridge_rlds_sample_dir
 from lerobot_emma.progress import progress
@@ -146,7 +147,7 @@ class BuildConfig:
             raise ValueError(f"source must be 'rlds' or 'raw', got {self.source!r}")
         if self.action_mode not in ("raw", "relabelled"):
             raise ValueError(f"action_mode must be 'raw' or 'relabelled', got {self.action_mode!r}")
-        if self.segments not in ("hdbscan", "phases"):
+        if self.segments not in SEGMENT_SOURCES:
             raise ValueError(f"segments must be 'hdbscan' or 'phases', got {self.segments!r}")
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard_index must be in [0, {self.num_shards}), got {self.shard_index}")

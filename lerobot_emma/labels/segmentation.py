@@ -36,6 +36,7 @@ from hdbscan._hdbscan_tree import compute_stability, condense_tree, get_clusters
 from lerobot_emma.labels.gripper import binarize_gripper
 
 NOISE = -1
+SEGMENT_SOURCES = ("hdbscan", "phases")  # `SegmentationConfig.source`
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ class SegmentationConfig:
     still_tolerance: float = 1e-9
 
     def __post_init__(self) -> None:
-        if self.source not in ("hdbscan", "phases"):
+        if self.source not in SEGMENT_SOURCES:
             raise ValueError(f"segmentation source must be 'hdbscan' or 'phases', got {self.source!r}")
         if self.min_cluster_size < 2:
             raise ValueError(f"min_cluster_size must be >= 2, got {self.min_cluster_size}")
