@@ -114,6 +114,11 @@ class EmmaConfig(PreTrainedConfig):
     # of another frame follow. See the sim study in docs/benchmarks.md.
     action_input_noise_bins: int = 0
     action_input_noise_prob: float = 0.5
+    # Training only: weight each target token's cross-entropy by (1 - p) ** focal_gamma, p the target's
+    # probability (the weight is not differentiated; Lin et al.'s focal weighting); 0 = plain cross-entropy
+    # (OpenVLA's recipe). Fitted tokens then stop drowning the few hard ones: in the sim study, Emma-X's one
+    # image-decided word of the first frame is 1 of about 123 target tokens (docs/simulation.md, item 20).
+    focal_gamma: float = 0.0
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256
     # Parameter dtype of the backbone; `lerobot-train` maps it to accelerate's mixed precision.
@@ -215,6 +220,8 @@ class EmmaConfig(PreTrainedConfig):
                 f"chunk_size > 1 needs cot_format='emma_x' (only its POLICIES block holds several actions), "
                 f"got {self.cot_format!r}"
             )
+        if not self.focal_gamma >= 0:
+            raise ValueError(f"focal_gamma must be >= 0 (0 = plain cross-entropy), got {self.focal_gamma}")
         if self.action_input_noise_bins < 0 or not 0 <= self.action_input_noise_prob <= 1:
             raise ValueError(
                 "need action_input_noise_bins >= 0 and 0 <= action_input_noise_prob <= 1, got "

@@ -74,6 +74,7 @@ CONTENTS_KEY, FULL, TRAINABLE = "emma.contents", "full", "trainable"
 BACKBONE_KEY = "emma.backbone_config"
 FROZEN_SHA256_KEY = "emma.frozen_sha256"
 MODEL_PREFIX = "model."  # the backbone's tensors in the policy's state dict
+REDUCTIONS = ("mean", "none", "token")  # forward: the batch mean, one loss per sample, one per target token
 logger = logging.getLogger(__name__)
 
 
@@ -331,14 +332,16 @@ class EmmaPolicy(PreTrainedPolicy):
     # --- training ---------------------------------------------------------------------------------------
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict[str, Any]]:
-        """Token cross-entropy on the targets; `reduction="none"` gives one loss per sample.
+        """Token cross-entropy on the targets (each token weighted by `focal_gamma`, if set), averaged per
+        sample; `reduction="none"` gives one loss per sample, `"token"` the plain cross-entropy of each
+        target token ([B, L - 1], aligned with `labels[:, 1:]`, 0 where nothing is supervised).
 
         The LM head is evaluated at the supervised positions only, by a loss that keeps nothing of its
         [N, V] logits but their softmax (`_head_loss`, `model.head_loss`): the same loss, statistics and
         gradients as the full [B, L + 256, V] logits up to float rounding, at a fraction of the cost.
         """
-        if reduction not in ("mean", "none"):
-            raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
         labels, action_mask = batch[LABELS], batch[ACTION_MASK]
         # Layout [BOS, P patches, text 1..L-1]: text token t + 1 is predicted at position P + t, and
         # token 1 from the last patch, so positions P .. P + L - 2 predict labels[:, 1:].
@@ -354,8 +357,12 @@ class EmmaPolicy(PreTrainedPolicy):
         scores = self._head_loss(hidden, selected, flat_targets, flat_is_action)
         token_loss = torch.zeros(targets.shape, dtype=scores.loss.dtype, device=scores.loss.device)
         token_loss = token_loss.masked_scatter(trained, scores.loss)  # [B, L - 1], 0 where untrained
-        per_sample = token_loss.sum(1) / trained.sum(1).clamp(min=1)
         stats = self._split_stats(scores, flat_targets, flat_is_action)
+        if reduction == "token":
+            return token_loss, stats
+        if self.config.focal_gamma:  # (1 - p) ** gamma, p = exp(-loss), a constant for the gradient
+            token_loss = token_loss * (-torch.expm1(-token_loss.detach())).pow(self.config.focal_gamma)
+        per_sample = token_loss.sum(1) / trained.sum(1).clamp(min=1)
         return (per_sample if reduction == "none" else per_sample.mean()), stats
 
     def _head_loss(self, hidden: Tensor, selected: Tensor, targets: Tensor, is_action: Tensor) -> HeadLoss:

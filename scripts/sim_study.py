@@ -26,9 +26,11 @@ Stages, each a real command run as a user would, each skipped when its output ex
    `emma_x` without the motion plan / the look-ahead gripper / the grounded reasoning. With
    `--refresh-variants`, Emma-X's checkpoint is also evaluated with the cheaper reasoning refresh modes
    (`INFERENCE_VARIANTS`, no training of their own).
-4. Open loop on the training frames: action-token accuracy (teacher forcing), and greedy generation on
-   every frame, in batches as `lerobot-eval` batches its envs: the share of frames acted exactly, the
-   first frame of each episode that is not, and how often the generated text parses completely.
+4. Open loop on the training frames: action-token accuracy (teacher forcing); on each episode's first
+   frame, the teacher-forced probability of its least likely target token (the decision margin); and
+   greedy generation on every frame, in batches as `lerobot-eval` batches its envs: the share of frames
+   acted exactly, the first frame of each episode that is not, and how often the generated text parses
+   completely.
 5. `lerobot-eval --env.type=simpler_bridge` per variant on the training layouts, and on `--eval-layouts`.
 6. `study.json` under --out; with --record, the table in docs/benchmarks.md and docs/img/sim_study.png.
 
@@ -238,6 +240,7 @@ class Study:
                 f"--policy.scheduler_decay_steps={a.steps}",
                 f"--policy.scheduler_warmup_steps={min(a.warmup_steps, a.steps)}",
                 f"--policy.action_input_noise_bins={a.action_input_noise_bins}",
+                f"--policy.focal_gamma={a.focal_gamma}",
                 f"--policy.normalization_mapping={json.dumps(normalization_mapping(a.action_normalization))}",
                 *flags,
                 f"--dataset.repo_id={REPO_ID}",
@@ -258,8 +261,11 @@ class Study:
     # ------------------------------------------------------------------------- 4. open loop
 
     def open_loop(self, variant: str) -> dict:
-        """On the training frames: action-token accuracy with teacher forcing (as in training), and greedy
-        generation from the prompt alone (as in closed loop, `_greedy`)."""
+        """On the training frames: action-token accuracy with teacher forcing (as in training); on each
+        episode's first frame, the probability of its least likely target token (the arm starts at the
+        same pose in every layout, so only the objects tell those frames apart, and the episode hinges on
+        that token: under 0.5 another token may win it); and greedy generation from the prompt alone (as
+        in closed loop, `_greedy`)."""
         cached = self.out / "open_loop" / f"{slug(variant)}.json"
         if cached.exists():
             return json.loads(cached.read_text())
@@ -280,14 +286,24 @@ class Study:
         dataset = LeRobotDataset(REPO_ID, root=self.demos, delta_timestamps=delta)
         loader = torch.utils.data.DataLoader(dataset, batch_size=32, collate_fn=lerobot_collate_fn)
         correct = total = 0.0
+        weakest = {}  # episode -> the probability of its first frame's least likely target token
         with torch.no_grad():
             for batch in progress(loader, desc=f"open loop {variant}", unit="batch"):
                 processed = pre(batch)
-                _, stats = policy.forward(processed)
+                token_loss, stats = policy.forward(processed, reduction="token")  # [B, L - 1]
                 n_action = int(processed[ACTION_MASK].sum())
                 correct += stats["action_accuracy"] * n_action
                 total += n_action
-            result = {"action_accuracy": correct / total, **self._greedy(policy, pre, dataset)}
+                for episode, frame, worst in zip(
+                    batch["episode_index"], batch["frame_index"], token_loss.max(1).values, strict=True
+                ):
+                    if int(frame) == 0:
+                        weakest[int(episode)] = float(torch.exp(-worst))
+            result = {
+                "action_accuracy": correct / total,
+                "first_frame_p": weakest,
+                **self._greedy(policy, pre, dataset),
+            }
         cached.parent.mkdir(parents=True, exist_ok=True)
         cached.write_text(json.dumps(result))
         return result
@@ -541,6 +557,12 @@ def main() -> int:
         default=8,
         help="--policy.action_input_noise_bins (0 = OpenVLA's recipe; see the study's diagnosis)",
     )
+    add(
+        "--focal-gamma",
+        type=float,
+        default=0.0,
+        help="--policy.focal_gamma: token losses weighted by (1 - p) ** gamma (0 = plain cross-entropy)",
+    )
     add("--num-workers", type=int, default=0, help="lerobot-train data workers (0: 2-core machines)")
     add("--seed", type=int, default=1000)
     add("--backbone", default="tiny", help="tiny, or a checkpoint such as openvla/openvla-7b")
@@ -634,7 +656,8 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         f"- training: `lerobot-train`, backbone `{args.backbone}`{layers} ({args.dtype}, lora_rank "
         f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
         "after "
-        f"{args.warmup_steps} warm-up steps, action-input noise {args.action_input_noise_bins} bins, seed "
+        f"{args.warmup_steps} warm-up steps, action-input noise {args.action_input_noise_bins} bins, "
+        f"{f'token losses focal-weighted (gamma {args.focal_gamma}), ' if args.focal_gamma else ''}seed "
         f"{args.seed}; eval: `lerobot-eval --env.type=simpler_bridge`, batch {args.eval_batch_size}, one "
         "episode per layout (seed = layout)",
         "",
@@ -663,6 +686,11 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         for row in rows
         if row["layouts"] == "train" and "first_miss" in row
     }
+    margins = {
+        row["variant"]: sorted(row["first_frame_p"].values())
+        for row in rows
+        if row["layouts"] == "train" and "first_frame_p" in row
+    }
     reused = {row["variant"]: row["weights"] for row in rows if "weights" in row}
     if reused:
         lines += [
@@ -681,6 +709,18 @@ def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, lis
         "episode whose action is not the demonstration's (None: every frame exact): "
         + "; ".join(f"{v}: {frames}" for v, frames in misses.items()),
     ]
+    if margins:
+        lines += [
+            "",
+            "First frames, teacher-forced: the probability of each training episode's least likely target "
+            "token (the arm starts at the same pose in every layout, so the objects alone decide it; below "
+            "0.5 another token may win): "
+            + "; ".join(
+                f"{v}: min {p[0]:.2f}, median {p[len(p) // 2]:.2f}, {sum(x < 0.5 for x in p)} of {len(p)} "
+                "below 0.5"
+                for v, p in margins.items()
+            ),
+        ]
     return "\n".join(lines)
 
 

@@ -81,6 +81,8 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
         assert 0.0 <= rows[variant, "train"]["action_accuracy"] <= 1.0
         assert 0.0 <= rows[variant, "train"]["greedy_exact"] <= 1.0
         assert set(rows[variant, "train"]["first_miss"]) == {"0"}  # the one training episode
+        assert set(rows[variant, "train"]["first_frame_p"]) == {"0"}
+        assert 0.0 < rows[variant, "train"]["first_frame_p"]["0"] < 1.0  # a probability, not a loss
         assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
     assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
     assert 0.0 <= rows["ecot", "train"]["parse_rate"] <= 1.0
@@ -111,6 +113,7 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
     assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
     assert "| emma_x | held-out | 0/1 (0%) |" in log
+    assert "least likely target token" in log and "emma_x: min " in log
     background = rows["emma_x background", "train"]  # emma_x's weights, evaluated with the flag
     assert background["weights"] == "emma_x" and set(background["successes"]) == {"0"}
     assert "action_accuracy" not in background and "emma_x's checkpoint with" in log

@@ -11,6 +11,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy
 from policy_fixtures import raw_batch, tiny_config, training_dataset
 
+from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.processor_emma import (
     ACTION_MASK,
@@ -28,6 +29,7 @@ VARIANTS = {
     "chunked": {"chunk_size": 3},
     "ablations": {"without_motion_plan": True, "without_grounded_reasoning": True},
     "lora": {"lora_rank": 4, "lora_targets": "all_linear"},
+    "focal": {"focal_gamma": 2.0},
 }
 
 
@@ -40,7 +42,8 @@ def full_logits_loss(policy, batch: dict) -> tuple[torch.Tensor, dict[str, float
     targets, is_action = batch[LABELS][:, 1:], batch[ACTION_MASK][:, 1:]
     token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=IGNORE_INDEX, reduction="none")
     trained = targets != IGNORE_INDEX
-    loss = ((token_loss * trained).sum(1) / trained.sum(1)).mean()
+    weight = (1 - torch.exp(-token_loss.detach())) ** policy.config.focal_gamma  # 1 without focal_gamma
+    loss = ((token_loss * weight * trained).sum(1) / trained.sum(1)).mean()
     token_loss, logits = token_loss.detach(), logits.detach()
     predicted = logits.argmax(-1)
     decode = policy.action_tokenizer.decode
@@ -84,6 +87,10 @@ def test_sparse_logits_match_the_full_logits_path(variant, emma_dataset_root: Pa
     reference_grads = torch.autograd.grad(reference_loss, params, allow_unused=True)
 
     assert relative(loss.detach(), reference_loss.detach()) <= TOLERANCE
+    if config.focal_gamma:  # every weight is below 1 (here within 1e-3 of it: nothing is fitted yet)
+        token_loss, _ = policy.forward(batch, reduction="token")
+        trained = batch[LABELS][:, 1:] != IGNORE_INDEX
+        assert loss < (token_loss.sum(1) / trained.sum(1)).mean()
     assert stats.keys() == reference_stats.keys()
     for name, value in reference_stats.items():
         assert stats[name] == pytest.approx(value, rel=TOLERANCE, abs=1e-9, nan_ok=True), name
@@ -96,7 +103,7 @@ def test_sparse_logits_match_the_full_logits_path(variant, emma_dataset_root: Pa
     assert compared > 0
 
 
-def test_per_sample_losses_match(emma_dataset: LeRobotDataset, llama2_tokenizer_model):
+def test_per_sample_and_per_token_losses_match(emma_dataset: LeRobotDataset, llama2_tokenizer_model):
     config = tiny_config(llama2_tokenizer_model)
     torch.manual_seed(0)
     policy = make_policy(config, ds_meta=emma_dataset.meta)
@@ -112,6 +119,11 @@ def test_per_sample_losses_match(emma_dataset: LeRobotDataset, llama2_tokenizer_
     trained = targets != IGNORE_INDEX
     expected = (token_loss * trained).sum(1) / trained.sum(1)
     torch.testing.assert_close(per_sample, expected, rtol=TOLERANCE, atol=0)
+    per_token, _ = policy.forward(batch, reduction="token")  # [B, L - 1], aligned with labels[:, 1:]
+    torch.testing.assert_close(per_token, token_loss * trained, rtol=TOLERANCE, atol=1e-7)
+    assert bool((per_token[~trained] == 0).all()) and bool((per_token[trained] > 0).all())
+    with pytest.raises(ValueError, match="reduction must be one of"):
+        policy.forward(batch, reduction="sum")
 
 
 def test_an_adapted_lm_head_is_refused(emma_dataset: LeRobotDataset, llama2_tokenizer_model):
@@ -124,3 +136,9 @@ def test_an_adapted_lm_head_is_refused(emma_dataset: LeRobotDataset, llama2_toke
     policy.model.language_model.lm_head = torch.nn.Sequential(head)
     with pytest.raises(TypeError, match=r"bias-free nn\.Linear, got Sequential"):
         policy.forward(pre(raw_batch(emma_dataset, [0])))
+
+
+@pytest.mark.parametrize("gamma", [-1.0, float("nan")])
+def test_bad_focal_gamma_is_refused(gamma):
+    with pytest.raises(ValueError, match="focal_gamma must be >= 0"):
+        EmmaConfig(device="cpu", focal_gamma=gamma)
