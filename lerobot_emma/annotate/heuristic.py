@@ -150,11 +150,12 @@ def _motion_text(motion: np.ndarray, objects: TaskObjects, holding: bool, releas
 
 
 def _direction_words(motion: np.ndarray) -> str:
-    """Axes moved by at least `MOVE_THRESHOLD_M`, largest first: e.g. "down and forward"."""
-    order = np.argsort(-np.abs(motion))
+    """Axes moved by at least `MOVE_THRESHOLD_M`, in x, y, z order (as Emma-X's movement plan): e.g.
+    "forward and down". Not largest first: which axis moved most flips between near-identical scenes,
+    where the directions do not (docs/simulation.md, item 21)."""
     words = [
         _DIRECTIONS[axis][0 if motion[axis] > 0 else 1]
-        for axis in order
+        for axis in range(len(_DIRECTIONS))
         if abs(motion[axis]) >= MOVE_THRESHOLD_M
     ]
     return " and ".join(words)

@@ -94,6 +94,25 @@ def test_holding_segments_follow_the_motion():
     )
 
 
+def test_directions_are_named_in_axis_order_whatever_moved_most():
+    """Two reaches in the same directions read the same, although a different axis moved most."""
+    request = synthetic_requests(1)[0]
+    length = len(request.segment_ids)
+    actions = np.ones((length, 7), np.float32)  # gripper open throughout: reaching
+    reasons = []
+    for forward, left, up in ((0.08, -0.02, -0.03), (0.02, -0.08, -0.03), (0.02, -0.03, -0.08)):
+        states = np.zeros((length, 7), np.float32)
+        states[:, :3] = np.linspace(0, 1, length)[:, None] * np.array([forward, left, up], np.float32)
+        reach = AnnotationRequest(
+            "k", "put carrot on plate", np.zeros(length, np.int64), request.frames, states, actions
+        )
+        reasons += heuristic_annotation(reach)[1]
+    assert reasons == ["the gripper is open and moving forward and right and down toward the carrot"] * 3
+    states[:, 1] = 0.005  # under 1 cm: not named
+    (reason,) = heuristic_annotation(reach)[1]
+    assert reason == "the gripper is open and moving forward and down toward the carrot"
+
+
 def test_heuristic_backend_through_annotate_many_needs_no_network():
     requests = synthetic_requests(3)
     results = list(annotate_many(requests, AnnotatorConfig(progress=False)))
