@@ -116,8 +116,8 @@ class EmmaConfig(PreTrainedConfig):
     action_input_noise_prob: float = 0.5
     # Training only: weight each target token's cross-entropy by (1 - p) ** focal_gamma, p the target's
     # probability (the weight is not differentiated; Lin et al.'s focal weighting); 0 = plain cross-entropy
-    # (OpenVLA's recipe). Fitted tokens then stop drowning the few hard ones: in the sim study, Emma-X's one
-    # image-decided word of the first frame is 1 of about 123 target tokens (docs/simulation.md, item 20).
+    # (OpenVLA's recipe). Fitted tokens then stop drowning the few hard ones; measured in the sim study
+    # (docs/simulation.md, item 20), whose default no longer needs it once the labels were fixed (item 21).
     focal_gamma: float = 0.0
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256

@@ -154,8 +154,8 @@ def _direction_words(motion: np.ndarray) -> str:
     "forward and down". Not largest first: which axis moved most flips between near-identical scenes,
     where the directions do not (docs/simulation.md, item 21)."""
     words = [
-        _DIRECTIONS[axis][0 if motion[axis] > 0 else 1]
-        for axis in range(len(_DIRECTIONS))
+        positive if motion[axis] > 0 else negative
+        for axis, (positive, negative) in enumerate(_DIRECTIONS)
         if abs(motion[axis]) >= MOVE_THRESHOLD_M
     ]
     return " and ".join(words)
