@@ -27,7 +27,8 @@ Stages, each a real command run as a user would, each skipped when its output ex
    `--refresh-variants`, Emma-X's checkpoint is also evaluated with the cheaper reasoning refresh modes
    (`INFERENCE_VARIANTS`, no training of their own).
 4. Open loop on the training frames: action-token accuracy (teacher forcing); on each episode's first
-   frame, the teacher-forced probability of its least likely target token (the decision margin); and
+   frame, the teacher-forced probability of its least likely target token (the decision margin) and
+   that token with the text before it (which decision it is); and
    greedy generation on every frame, in batches as `lerobot-eval` batches its envs: the share of frames
    acted exactly, the first frame of each episode that is not, and how often the generated text parses
    completely.
@@ -264,8 +265,8 @@ class Study:
         """On the training frames: action-token accuracy with teacher forcing (as in training); on each
         episode's first frame, the probability of its least likely target token (the arm starts at the
         same pose in every layout, so only the objects tell those frames apart, and the episode hinges on
-        that token: under 0.5 another token may win it); and greedy generation from the prompt alone (as
-        in closed loop, `_greedy`)."""
+        that token: under 0.5 another token may win it), with that token and the text before it; and
+        greedy generation from the prompt alone (as in closed loop, `_greedy`)."""
         cached = self.out / "open_loop" / f"{slug(variant)}.json"
         if cached.exists():
             return json.loads(cached.read_text())
@@ -287,6 +288,7 @@ class Study:
         loader = torch.utils.data.DataLoader(dataset, batch_size=32, collate_fn=lerobot_collate_fn)
         correct = total = 0.0
         weakest = {}  # episode -> the probability of its first frame's least likely target token
+        weakest_token = {}  # episode -> [the text before that token, the token]
         with torch.no_grad():
             for batch in progress(loader, desc=f"open loop {variant}", unit="batch"):
                 processed = pre(batch)
@@ -294,14 +296,17 @@ class Study:
                 n_action = int(processed[ACTION_MASK].sum())
                 correct += stats["action_accuracy"] * n_action
                 total += n_action
-                for episode, frame, worst in zip(
-                    batch["episode_index"], batch["frame_index"], token_loss.max(1).values, strict=True
-                ):
-                    if int(frame) == 0:
-                        weakest[int(episode)] = float(torch.exp(-worst))
+                worst = token_loss.max(1)
+                for row in (batch["frame_index"] == 0).nonzero().flatten().tolist():
+                    episode, position = int(batch["episode_index"][row]), int(worst.indices[row])
+                    weakest[episode] = float(torch.exp(-worst.values[row]))
+                    weakest_token[episode] = token_in_context(
+                        policy.tokenizer, processed[INPUT_IDS][row, 1:], position
+                    )
             result = {
                 "action_accuracy": correct / total,
                 "first_frame_p": weakest,
+                "first_frame_token": weakest_token,
                 **self._greedy(policy, pre, dataset),
             }
         cached.parent.mkdir(parents=True, exist_ok=True)
@@ -508,6 +513,13 @@ def _through(steps: list, action: torch.Tensor) -> torch.Tensor:
     for step in steps:
         transition = step(transition)
     return transition[TransitionKey.ACTION]
+
+
+def token_in_context(tokenizer: Any, targets: torch.Tensor, position: int, before: int = 6) -> list[str]:
+    """[the `before` tokens' text before `targets[position]`, that token's text]: which decision a weak
+    token is (a digit of NEXT GRIPPER, a direction word, an action bin) without the whole sequence."""
+    context = tokenizer.decode(targets[max(0, position - before) : position].tolist())
+    return [context, tokenizer.decode([int(targets[position])])]
 
 
 def layouts_label(layout_ids: list[int]) -> str:

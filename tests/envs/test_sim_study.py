@@ -83,6 +83,8 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
         assert set(rows[variant, "train"]["first_miss"]) == {"0"}  # the one training episode
         assert set(rows[variant, "train"]["first_frame_p"]) == {"0"}
         assert 0.0 < rows[variant, "train"]["first_frame_p"]["0"] < 1.0  # a probability, not a loss
+        context, token = rows[variant, "train"]["first_frame_token"]["0"]  # which decision that is
+        assert isinstance(context, str) and isinstance(token, str)
         assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
     assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
     assert 0.0 <= rows["ecot", "train"]["parse_rate"] <= 1.0
