@@ -49,7 +49,7 @@ sim-study: install
 demo: install
 	$(VENV)/bin/emma-build-dataset --data_dir=$(EMMA_SHARED)/data/bridge_rlds_sample/1.0.0 \
 		--root=outputs/datasets/bridge_sample_emma --repo_id=local/bridge_sample_emma --overwrite=true \
-		--annotator.backend=heuristic --gripper_locator.method=projection
+		--annotator.backend=heuristic --gripper_locator.method=ecot
 	$(VENV)/bin/emma-viz episode --dataset=outputs/datasets/bridge_sample_emma --episode=5 \
 		--out=outputs/viz/bridge_sample_episode5.mp4
 	$(VENV)/bin/emma-viz segments --dataset=outputs/datasets/bridge_sample_emma --episode=5 \

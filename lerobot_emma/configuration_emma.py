@@ -13,7 +13,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_emma.model.configuration import TINY_PATCH_SIZES
 from lerobot_emma.paths import shared_dir
-from lerobot_emma.reasoning.cot import Ablations
+from lerobot_emma.reasoning.cot import LABEL_MASKS, Ablations
 from lerobot_emma.reasoning.gripper_conventions import GRIPPER_TRANSFORMS
 
 COT_FORMATS = ("emma_x", "ecot", "openvla")
@@ -50,6 +50,10 @@ class EmmaConfig(PreTrainedConfig):
     # Chain-of-thought layout: `emma_x` (REASONING/SUBTASK/NEXT GRIPPER/MOVEMENT/POLICIES blocks), `ecot`
     # (ECoT tags) or `openvla` (no reasoning, actions only: the baseline).
     cot_format: str = "emma_x"
+    # Which tokens carry the loss: `release` = as each format's authors trained it (ECoT: the whole
+    # sequence, prompt included, its labels being its input ids; Emma-X: the answer after `Out:`; OpenVLA:
+    # the action ids and EOS); `answer` = the answer only for every format (ECoT's prompt masked too).
+    label_mask: str = "release"
     # The paper's ablations (`reasoning.cot.Ablations`): drop the MOVEMENT block, the NEXT GRIPPER block,
     # or the REASONING + SUBTASK blocks from the target (ECoT: the matching tags).
     without_motion_plan: bool = False
@@ -174,6 +178,8 @@ class EmmaConfig(PreTrainedConfig):
         super().__post_init__()
         if self.cot_format not in COT_FORMATS:
             raise ValueError(f"cot_format must be one of {COT_FORMATS}, got {self.cot_format!r}")
+        if self.label_mask not in LABEL_MASKS:
+            raise ValueError(f"label_mask must be one of {LABEL_MASKS}, got {self.label_mask!r}")
         if self.dtype not in ("bfloat16", "float32"):
             raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {self.dtype!r}")
         if self.n_action_bins < 2:

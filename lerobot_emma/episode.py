@@ -8,7 +8,7 @@ back into the source that made them.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -57,6 +57,21 @@ class Episode:
 
     def __len__(self) -> int:
         return len(self.states)
+
+    def take(self, frames: np.ndarray | slice) -> Episode:
+        """The episode at `frames` (indices or a slice) only: every per-frame array selected alike."""
+        return replace(
+            self,
+            states=self.states[frames],
+            actions=self.actions[frames],
+            images={name: images[frames] for name, images in self.images.items()},
+            steps=self.steps[frames],
+            gripper_px=None if self.gripper_px is None else self.gripper_px[frames],
+            phases=None if self.phases is None else tuple(np.asarray(self.phases, dtype=object)[frames]),
+            object_boxes=None
+            if self.object_boxes is None
+            else {name: boxes[frames] for name, boxes in self.object_boxes.items()},
+        )
 
 
 @dataclass(frozen=True)

@@ -357,7 +357,7 @@ class EmmaPolicy(PreTrainedPolicy):
         scores = self._head_loss(hidden, selected, flat_targets, flat_is_action)
         token_loss = torch.zeros(targets.shape, dtype=scores.loss.dtype, device=scores.loss.device)
         token_loss = token_loss.masked_scatter(trained, scores.loss)  # [B, L - 1], 0 where untrained
-        stats = self._split_stats(scores, flat_targets, flat_is_action)
+        stats = self._split_stats(scores, flat_targets, flat_is_action, _in_prompt(batch, targets)[trained])
         if reduction == "token":
             return token_loss, stats
         if self.config.focal_gamma:  # (1 - p) ** gamma, p = exp(-loss), a constant for the gradient
@@ -388,17 +388,19 @@ class EmmaPolicy(PreTrainedPolicy):
         first, last = self.action_tokenizer.first_id, self.action_tokenizer.last_id
         return torch.where(hit, (input_ids + sign * magnitude).clamp(first, last), input_ids)
 
-    def _split_stats(self, scores: HeadLoss, targets: Tensor, is_action: Tensor) -> dict:
+    def _split_stats(self, scores: HeadLoss, targets: Tensor, is_action: Tensor, in_prompt: Tensor) -> dict:
         """Action-token loss/accuracy, the L1 of the decoded actions, and the reasoning (CoT) part, for
-        logging, over the N supervised tokens. The L1 is in the normalised [-1, 1] space, predicted ids
-        decoded as the reference does (a non-action id counts as an end bin). A token counts as correct
-        when its target has the highest logit (greedy decoding's pick but for exact ties)."""
-        cot = ~is_action
+        logging, over the N supervised tokens; where the prompt is in the loss (ECoT's label mask), its
+        tokens are reported apart (`prompt_loss`, `prompt_accuracy`), not as reasoning. The L1 is in the
+        normalised [-1, 1] space, predicted ids decoded as the reference does (a non-action id counts as an
+        end bin). A token counts as correct when its target has the highest logit (greedy decoding's pick
+        but for exact ties)."""
+        cot = ~is_action & ~in_prompt
         with torch.no_grad():
             token_loss, correct = scores.loss.detach(), scores.correct.float()
             decode = self.action_tokenizer.decode
             l1 = (decode(scores.predicted, strict=False) - decode(targets[is_action], strict=False)).abs()
-            return {
+            stats = {
                 "action_loss": _masked_mean(token_loss, is_action),
                 "cot_loss": _masked_mean(token_loss, cot),
                 "action_l1": float(l1.mean()) if l1.numel() else float("nan"),
@@ -406,6 +408,10 @@ class EmmaPolicy(PreTrainedPolicy):
                 "cot_accuracy": _masked_mean(correct, cot),
                 "n_target_tokens": float(targets.numel()),
             }
+            if in_prompt.any():
+                stats["prompt_loss"] = _masked_mean(token_loss, in_prompt)
+                stats["prompt_accuracy"] = _masked_mean(correct, in_prompt)
+            return stats
 
     # --- inference --------------------------------------------------------------------------------------
 
@@ -482,6 +488,12 @@ def _current_pixels(batch: dict[str, Any], batch_size: int) -> list[tuple[int, i
     if not isinstance(column, Tensor) or column.shape != (batch_size, 2):
         return [None] * batch_size
     return [pixel_on_grid(xy) for xy in column]
+
+
+def _in_prompt(batch: dict[str, Any], targets: Tensor) -> Tensor:
+    """[B, L - 1]: whether each of `labels[:, 1:]` is a prompt id (in the loss only under ECoT's mask)."""
+    positions = torch.arange(1, targets.shape[1] + 1, device=targets.device)
+    return positions[None] < batch[PROMPT_LENGTH].to(targets.device)[:, None]
 
 
 def _masked_mean(values: Tensor, mask: Tensor) -> float:

@@ -49,8 +49,16 @@ from lerobot_emma.reasoning.cot import (
     build_target,
     gripper_positions,
     ids_to_bins,
+    parse_policy_bins,
+    prompt_in_loss,
 )
-from lerobot_emma.reasoning.prompts import ecot_prompt, emma_x_prompt_ids, encode_prompt, openvla_prompt_ids
+from lerobot_emma.reasoning.prompts import (
+    ecot_prompt,
+    emma_x_prompt_ids,
+    encode_prompt,
+    openvla_prompt_ids,
+    pure_prompt,
+)
 
 RELEASE_FRAME = 256  # the release's detector finds the gripper in 256 x 256 frames ...
 NOT_FOUND = (-1, -1)  # ... and returns this pixel when it does not find it
@@ -191,8 +199,8 @@ def _action_chunks(action: torch.Tensor, is_pad: torch.Tensor | None, batch: int
 
 
 def _ecot_fields(row: dict[str, Any], bins: list[list[int]]) -> CotFields:
-    """ECoT's tags from the dataset's `observation.ecot.*` columns (`labels.ecot`) and the Emma subtask
-    and reason (ECoT's SUBTASK, SUBTASK REASONING). TASK is the instruction: ECoT's LLM restated it."""
+    """ECoT's eight tag values from the dataset's `observation.ecot.*` columns (`labels.ecot`, or ECoT's
+    release imported as it is)."""
     missing = [column for column in schema.ECOT_COLUMNS if row[column] is None]
     if missing:
         raise KeyError(
@@ -200,11 +208,11 @@ def _ecot_fields(row: dict[str, Any], bins: list[list[int]]) -> CotFields:
             "batch: rebuild the dataset with this version of emma-build-dataset (or emma-record-expert)"
         )
     return CotFields(
-        task=row["task"],
+        task=str(row[schema.ECOT_TASK]),
         plan=str(row[schema.ECOT_PLAN]),
         visible_objects=str(row[schema.ECOT_VISIBLE_OBJECTS]),
-        reason=str(row["reason"] or ""),
-        subtask=str(row["subtask"] or ""),
+        reason=str(row[schema.ECOT_SUBTASK_REASON]),
+        subtask=str(row[schema.ECOT_SUBTASK]),
         move_reason=str(row[schema.ECOT_MOVE_REASON]),
         move=str(row[schema.ECOT_MOVE]),
         gripper_positions=gripper_positions(str(row[schema.ECOT_GRIPPER_POSITION])),
@@ -218,13 +226,15 @@ class EmmaPackInputsStep(ProcessorStep):
     """Image -> OpenVLA `pixel_values`; task (+ gripper pixel) -> prompt ids; with an action, + CoT target.
 
     Output (added to the observation): pixel values [B, C, 224, 224], input ids / attention mask / labels /
-    action mask [B, L] right-padded, and the prompt length per row. Labels are -100 on the prompt and the
-    pads. Only plain values are serialised; the tokenizer is loaded from `tokenizer_path`.
+    action mask [B, L] right-padded, and the prompt length per row. Labels are -100 on the pads and, unless
+    `label_mask` keeps it as the format's authors did (ECoT's `release`), on the prompt. Only plain values
+    are serialised; the tokenizer is loaded from `tokenizer_path`.
     """
 
     tokenizer_path: str = ""
     camera_key: str = "observation.images.image_0"
     cot_format: str = "emma_x"
+    label_mask: str = "release"
     gripper_source: str = "dataset"
     without_motion_plan: bool = False
     without_lookahead_gripper: bool = False
@@ -250,12 +260,15 @@ class EmmaPackInputsStep(ProcessorStep):
     def action_tokenizer(self) -> ActionTokenizer:
         return ActionTokenizer(vocab_size=self.tokenizer.vocab_size, n_bins=self.n_action_bins)
 
-    def prompt_ids(self, task: str, gripper: tuple[int, int] | None) -> list[int]:
-        """The format's inference prompt; Emma-X writes the release's [0, 0] for an unknown gripper."""
+    def prompt_ids(self, task: str, gripper: tuple[int, int] | None, verbatim: str = "") -> list[int]:
+        """The format's inference prompt; Emma-X writes the release's [0, 0] for an unknown gripper, and
+        a release's own user message where it has one (`verbatim`, `schema.VERBATIM_PROMPT`)."""
         if self.cot_format == "openvla":
             return openvla_prompt_ids(self.tokenizer, task)
         if self.cot_format == "ecot":
             return encode_prompt(self.tokenizer, ecot_prompt(task), append_space_token=False)
+        if verbatim:
+            return encode_prompt(self.tokenizer, pure_prompt(verbatim), append_space_token=False)
         use = gripper if self.gripper_source == "dataset" and gripper is not None else UNKNOWN_ON_GRID
         return emma_x_prompt_ids(self.tokenizer, task, list(use))
 
@@ -263,10 +276,16 @@ class EmmaPackInputsStep(ProcessorStep):
         """Target ids and the positions of the action ids in them, for one training row.
 
         `actions` is (K, 7): this step's action and the next ones, one POLICIES group each (K = 1 unless
-        the policy's `chunk_size` is larger).
+        the policy's `chunk_size` is larger). Where the dataset fixes the POLICIES block's bins
+        (`schema.POLICY_BINS`, a release's), they are used instead; formats of one action take the first.
         """
-        action_ids = self.action_tokenizer.encode(actions.detach().cpu().double().numpy())
-        bins = [ids_to_bins(group, self.action_tokenizer) for group in action_ids.tolist()]
+        if row["policy_bins"]:
+            bins = parse_policy_bins(row["policy_bins"], self.n_action_bins)
+        else:
+            action_ids = self.action_tokenizer.encode(actions.detach().cpu().double().numpy())
+            bins = [ids_to_bins(group, self.action_tokenizer) for group in action_ids.tolist()]
+        if self.cot_format != "emma_x":
+            bins = bins[:1]
         if self.cot_format == "ecot":
             fields = _ecot_fields(row, bins)
             target = build_target(self.tokenizer, fields, "ecot", self.ablations, self.action_tokenizer)
@@ -277,13 +296,21 @@ class EmmaPackInputsStep(ProcessorStep):
             gripper_next=row["lookahead"],
             movement=str(row["motion"] or ""),
             actions=bins,
+            head=self._verbatim_head(row),
         )
         # A frame whose look-ahead pixel is unknown (NaN) is trained without its NEXT GRIPPER block.
         ablations = self.ablations
-        if fields.gripper_next is None and not ablations.without_lookahead_gripper:
+        if fields.gripper_next is None and fields.head is None and not ablations.without_lookahead_gripper:
             ablations = Ablations(ablations.without_motion_plan, True, ablations.without_grounded_reasoning)
         target = build_target(self.tokenizer, fields, self.cot_format, ablations, self.action_tokenizer)
         return target.ids, target.action_positions
+
+    def _verbatim_head(self, row: dict[str, Any]) -> str | None:
+        """A release's answer the columns cannot render, trained as it is (only without ablations: its
+        blocks are not known apart)."""
+        if row["verbatim_reasoning"] and self.ablations == Ablations():
+            return row["verbatim_reasoning"]
+        return None
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         observation = dict(transition.get(TransitionKey.OBSERVATION) or {})
@@ -297,7 +324,7 @@ class EmmaPackInputsStep(ProcessorStep):
         chunks = None if action is None else _action_chunks(action, data.get("action_is_pad"), batch)
         sequences = []
         for b, row in enumerate(rows):
-            prompt = self.prompt_ids(row["task"], row["gripper"])
+            prompt = self.prompt_ids(row["task"], row["gripper"], row["verbatim_prompt"])
             ids, positions = ([], []) if chunks is None else self.target(row, chunks[b])
             sequences.append((prompt, ids, positions))
         observation.update(self._pad(sequences))
@@ -317,27 +344,35 @@ class EmmaPackInputsStep(ProcessorStep):
             "subtask": _as_list(observation.get(schema.SUBTASK), batch),
             "reason": _as_list(observation.get(schema.REASON), batch),
             "motion": _as_list(observation.get(schema.MOTION_PLAN), batch),
+            "policy_bins": _as_list(observation.get(schema.POLICY_BINS), batch),
+            "verbatim_prompt": _as_list(observation.get(schema.VERBATIM_PROMPT), batch),
+            "verbatim_reasoning": _as_list(observation.get(schema.VERBATIM_REASONING), batch),
             **{column: _as_list(observation.get(column), batch) for column in schema.ECOT_COLUMNS},
         }
         rows = [{name: values[b] for name, values in columns.items()} for b in range(batch)]
         for row in rows:
-            row["task"] = str(row["task"] or "")
+            for name in ("task", "policy_bins", "verbatim_prompt", "verbatim_reasoning"):
+                row[name] = str(row[name] or "")
             row["gripper"], row["lookahead"] = pixel_on_grid(row["gripper"]), pixel_on_grid(row["lookahead"])
         return rows
 
     def _pad(self, sequences: list[tuple[list[int], list[int], list[int]]]) -> dict[str, torch.Tensor]:
-        """[prompt + target] right-padded, labels -100 on prompt and pads, action mask on action ids."""
+        """[prompt + target] right-padded, labels -100 on the pads (and the prompt unless it is in the
+        loss), action mask on action ids."""
         length = max(len(p) + len(t) for p, t, _ in sequences)
         batch = len(sequences)
         input_ids = torch.full((batch, length), self.tokenizer.pad_token_id, dtype=torch.long)
         attention = torch.zeros((batch, length), dtype=torch.long)
         labels = torch.full((batch, length), IGNORE_INDEX, dtype=torch.long)
         action_mask = torch.zeros((batch, length), dtype=torch.bool)
+        first_label = 0 if prompt_in_loss(self.cot_format, self.label_mask) else None
         for b, (prompt, target, positions) in enumerate(sequences):
             row = prompt + target
             input_ids[b, : len(row)] = torch.tensor(row)
             attention[b, : len(row)] = 1
-            labels[b, len(prompt) : len(row)] = torch.tensor(target, dtype=torch.long)
+            if target:  # at inference there is nothing to learn
+                start = len(prompt) if first_label is None else first_label
+                labels[b, start : len(row)] = torch.tensor(row[start:], dtype=torch.long)
             action_mask[b, [len(prompt) + p for p in positions]] = True
         prompt_length = torch.tensor([len(p) for p, _, _ in sequences], dtype=torch.long)
         return {
@@ -372,6 +407,7 @@ def make_emma_pre_post_processors(
         tokenizer_path=config.resolved_tokenizer_path(),
         camera_key=config.camera_key,
         cot_format=config.cot_format,
+        label_mask=config.label_mask,
         gripper_source=config.gripper_source,
         without_motion_plan=config.without_motion_plan,
         without_lookahead_gripper=config.without_lookahead_gripper,

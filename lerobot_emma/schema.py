@@ -23,10 +23,17 @@ SUBTASK = "observation.emma.subtask"
 REASON = "observation.emma.reason"
 GRIPPER_PX = "observation.emma.gripper_px"
 LOOKAHEAD_GRIPPER_PX = "observation.emma.lookahead_gripper_px"
+# What a released dataset fixes that the columns above cannot say (`annotate.release`); "" elsewhere.
+POLICY_BINS = "observation.emma.policy_bins"
+VERBATIM_PROMPT = "observation.emma.verbatim_prompt"
+VERBATIM_REASONING = "observation.emma.verbatim_reasoning"
 # ECoT's per-frame values (`lerobot_emma.labels.ecot`), each the string ECoT writes after its tag; "" is
-# ECoT's own value for an unknown field. Its SUBTASK and SUBTASK REASONING are the columns above.
+# ECoT's own value for an unknown field.
+ECOT_TASK = "observation.ecot.task"
 ECOT_PLAN = "observation.ecot.plan"
 ECOT_VISIBLE_OBJECTS = "observation.ecot.visible_objects"
+ECOT_SUBTASK_REASON = "observation.ecot.subtask_reason"
+ECOT_SUBTASK = "observation.ecot.subtask"
 ECOT_MOVE_REASON = "observation.ecot.move_reason"
 ECOT_MOVE = "observation.ecot.move"
 ECOT_GRIPPER_POSITION = "observation.ecot.gripper_position"
@@ -66,6 +73,23 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
         {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "gripper position at the look-ahead frame, same convention; NaN until localised",
     ),
+    POLICY_BINS: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "the POLICIES block's action bins (0..255) as JSON `[[7 bins], ...]` where a release fixed them "
+        "(Emma-X's: the actions up to the look-ahead frame); empty: the action column is binned",
+    ),
+    VERBATIM_PROMPT: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "a release's user message where task and gripper pixel do not render it; empty otherwise",
+    ),
+    VERBATIM_REASONING: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "a release's answer before `POLICIES:` where the columns do not render it; empty otherwise",
+    ),
+    ECOT_TASK: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT TASK: the instruction (ECoT's LLM restated it: its release's value when imported)",
+    ),
     ECOT_PLAN: (
         {"dtype": "string", "shape": (1,), "names": None},
         "ECoT PLAN: the subtasks from this frame's segment to the last, joined by ', ' "
@@ -75,6 +99,14 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
         {"dtype": "string", "shape": (1,), "names": None},
         "ECoT VISIBLE OBJECTS: `name [x0, y0, x1, y1], ...` on the 256-px image_0: simulator boxes or "
         "OWLv2 detections of the instruction's objects (empty: no boxes)",
+    ),
+    ECOT_SUBTASK_REASON: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT SUBTASK REASONING: the segment's reason (ECoT's release's value when imported)",
+    ),
+    ECOT_SUBTASK: (
+        {"dtype": "string", "shape": (1,), "names": None},
+        "ECoT SUBTASK: the segment's subtask (ECoT's release's value when imported)",
     ),
     ECOT_MOVE_REASON: (
         {"dtype": "string", "shape": (1,), "names": None},
@@ -87,7 +119,7 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
     ECOT_GRIPPER_POSITION: (
         {"dtype": "string", "shape": (1,), "names": None},
         "ECoT GRIPPER POSITION: this frame's gripper pixel and the next 4, `[x, y, ...]` on the 256-px "
-        "image_0 (empty when one is unknown or off the image)",
+        "image_0, unclamped (empty when one is unknown)",
     ),
     SOURCE_FILE: (
         {"dtype": "string", "shape": (1,), "names": None},
@@ -104,7 +136,19 @@ EMMA_FEATURES: dict[str, tuple[dict, str]] = {
 }
 NAN_UNTIL_FILLED = (GRIPPER_PX, LOOKAHEAD_GRIPPER_PX)
 EMMA_COLUMNS = tuple(EMMA_FEATURES)
-ECOT_COLUMNS = (ECOT_PLAN, ECOT_VISIBLE_OBJECTS, ECOT_MOVE_REASON, ECOT_MOVE, ECOT_GRIPPER_POSITION)
+# in ECoT's tag order: TASK, PLAN, VISIBLE OBJECTS, SUBTASK REASONING, SUBTASK, MOVE REASONING, MOVE,
+# GRIPPER POSITION
+ECOT_COLUMNS = (
+    ECOT_TASK,
+    ECOT_PLAN,
+    ECOT_VISIBLE_OBJECTS,
+    ECOT_SUBTASK_REASON,
+    ECOT_SUBTASK,
+    ECOT_MOVE_REASON,
+    ECOT_MOVE,
+    ECOT_GRIPPER_POSITION,
+)
+RELEASE_COLUMNS = (POLICY_BINS, VERBATIM_PROMPT, VERBATIM_REASONING)
 
 
 def dataset_features(cameras: dict[str, tuple[int, int]], use_videos: bool) -> dict[str, dict]:

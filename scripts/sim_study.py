@@ -59,7 +59,7 @@ import torch
 from benchlib import DOC, machine, publish
 
 from lerobot_emma.envs.recorder import ExpertActor, rollout
-from lerobot_emma.processor_emma import ACTION_MASK, INPUT_IDS
+from lerobot_emma.processor_emma import ACTION_MASK, INPUT_IDS, PROMPT_LENGTH
 from lerobot_emma.progress import progress
 from lerobot_emma.reasoning.cot import ACTION_DIM
 
@@ -296,7 +296,9 @@ class Study:
                 n_action = int(processed[ACTION_MASK].sum())
                 correct += stats["action_accuracy"] * n_action
                 total += n_action
-                worst = token_loss.max(1)
+                # the answer's tokens only (ECoT's label mask also trains its prompt)
+                answer = torch.arange(1, token_loss.shape[1] + 1)[None] >= processed[PROMPT_LENGTH][:, None]
+                worst = token_loss.masked_fill(~answer, 0.0).max(1)
                 for row in (batch["frame_index"] == 0).nonzero().flatten().tolist():
                     episode, position = int(batch["episode_index"][row]), int(worst.indices[row])
                     weakest[episode] = float(torch.exp(-worst.values[row]))

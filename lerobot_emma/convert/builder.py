@@ -28,6 +28,13 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
+from lerobot_emma.annotate.release import (
+    EcotFeaturesConfig,
+    ReleasedAnnotationsConfig,
+    ReleaseLookup,
+    open_lookup,
+    unmatched_trajectories,
+)
 from lerobot_emma.bridge import iter_raw_candidates, iter_rlds_candidates
 from lerobot_emma.convert.card import card_kwargs, write_card
 from lerobot_emma.convert.episodes import (
@@ -52,6 +59,13 @@ from lerobot_emma.progress import progress
 
 REPORT = "emma_build_report.json"
 MANIFEST = "emma_part.json"
+SEEN_KEYS = "emma_seen_keys.json"  # the input episodes' keys, for the release's "not in the input" count
+RELEASE_STATISTICS = "meta/emma_x_release_statistics.json"
+LISTED = 100  # report lists are cut to this many entries (the counts are whole)
+LAST_FRAME_NOTE = (
+    "the release's last frame of each trajectory has no sample (it is the last segment's look-ahead "
+    "target only): it is not written, and that segment's look-ahead index is the episode's length"
+)
 EXECUTORS = ("local", "slurm")
 
 
@@ -111,8 +125,20 @@ class BuildConfig:
     # annotation fails is skipped and reported. Remote backends cache answers in `<root>.vlm_cache.sqlite`.
     annotate: bool = True
     annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
-    # Fill the gripper-pixel columns: `--gripper_locator.method=none|detector|projection` (OWLv2 + SAM
-    # detections, fitted to a projection of the end-effector position per episode); see GripperLocatorConfig.
+    # Released annotations instead of annotating afresh (docs/dataset.md, "Train on the released Emma-X
+    # data"): `--annotations.source=emma_x_gcot --annotations.path=<second_version.json or folder>
+    # --annotations.tag=aug_multiple_policy` gives the Emma columns the release's text, segments and
+    # pixels; `--ecot_features.path=<embodied_features_bridge.json>` gives the ECoT columns ECoT's tags
+    # and both formats ECoT's gripper track. An episode keeps the release's frames only. The annotator
+    # and gripper locator then fill only what the releases lack, and the report counts what they did.
+    annotations: ReleasedAnnotationsConfig = field(default_factory=ReleasedAnnotationsConfig)
+    ecot_features: EcotFeaturesConfig = field(default_factory=EcotFeaturesConfig)
+    # With released annotations: skip input episodes neither release has (default: label and annotate
+    # them here as configured, which the report lists).
+    skip_unreleased: bool = False
+    # Fill the gripper-pixel columns: `--gripper_locator.method=ecot|projection|detector|none` (OWLv2 + SAM
+    # detections; `ecot`, the default, is ECoT's track and mask pixel rule, which Emma-X's and ECoT's
+    # released pixels are; `projection` our camera fit); see GripperLocatorConfig.
     gripper_locator: GripperLocatorConfig = field(default_factory=GripperLocatorConfig)
     # Boxes for ECoT's VISIBLE OBJECTS where the source has none: `--object_detector.method=owlv2` detects
     # the instruction's object and target in every frame of the first camera; see ObjectDetectorConfig.
@@ -264,19 +290,18 @@ class PartWriter:
             entry["annotation"] = prepared.annotation_note
         if prepared.objects_note:
             entry["objects"] = prepared.objects_note
+        if prepared.release is not None:
+            entry["release"] = dict(prepared.release.counts)
         unknown = {column: sum(frame[column] == "" for frame in frames) for column in schema.ECOT_COLUMNS}
         entry["ecot_unknown"] = {column: n for column, n in unknown.items() if n}
         self.manifest["converted"].append(entry)
 
     def skip(self, candidate: EpisodeCandidate, error: SkipEpisode) -> None:
-        self.manifest["skipped"].append(
-            {
-                "ordinal": candidate.ordinal,
-                "where": candidate.where,
-                "category": error.category,
-                "reason": str(error),
-            }
-        )
+        entry = {"ordinal": candidate.ordinal, "where": candidate.where, "category": error.category}
+        entry["reason"] = str(error)
+        if error.key is not None:
+            entry["key"] = error.key
+        self.manifest["skipped"].append(entry)
 
     def commit(self) -> None:
         if self.dataset is not None:
@@ -309,13 +334,21 @@ def _prepare(cfg: BuildConfig, parts_dir: Path) -> None:
         shutil.rmtree(stale)
 
 
-def _settings(cfg: BuildConfig) -> EpisodeSettings:
+def release_lookup(cfg: BuildConfig) -> ReleaseLookup | None:
+    """The configured releases' indexes (built on first use), or None."""
+    trailing = 1 if cfg.action_mode == "relabelled" else 0  # relabelling drops an episode's last step
+    return open_lookup(cfg.annotations, cfg.ecot_features, trailing)
+
+
+def _settings(cfg: BuildConfig, release: ReleaseLookup | None) -> EpisodeSettings:
     return EpisodeSettings(
         cameras=tuple(cfg.cameras),
         image_size=cfg.image_size,
         action_mode=cfg.action_mode,
         skip_no_instruction=cfg.skip_no_instruction,
         labels=LabelConfig.preset(cfg.preset, cfg.motion_style, source=cfg.segments),  # type: ignore[arg-type]
+        release=release,
+        skip_unreleased=cfg.skip_unreleased,
     )
 
 
@@ -330,7 +363,12 @@ def _annotator(cfg: BuildConfig) -> AnnotatorConfig | None:
     return cfg.annotator
 
 
-def write_parts(cfg: BuildConfig, parts_dir: Path, source: EpisodeSource | None = None) -> None:
+def write_parts(
+    cfg: BuildConfig,
+    parts_dir: Path,
+    source: EpisodeSource | None = None,
+    release: ReleaseLookup | None = None,
+) -> None:
     """Convert this shard's episodes into committed parts, skipping those earlier parts already hold."""
     manifests = _manifests(_committed_parts(parts_dir))
     done = {item["ordinal"] for m in manifests for item in m["converted"] + m["skipped"]}
@@ -338,7 +376,9 @@ def write_parts(cfg: BuildConfig, parts_dir: Path, source: EpisodeSource | None 
     next_part = len(manifests)
     part = PartWriter(parts_dir / f"part-{next_part:06d}", cfg)
     todo = (c for c in _candidates(cfg, source) if c.ordinal not in done)
-    prepared = gripper_stream(prepared_stream(todo, _settings(cfg)), cfg.gripper_locator, cfg.cameras[0])
+    prepared = gripper_stream(
+        prepared_stream(todo, _settings(cfg, release)), cfg.gripper_locator, cfg.cameras[0]
+    )
     prepared = objects_stream(prepared, cfg.object_detector, cfg.cameras[0])
     stream = annotated_stream(prepared, _annotator(cfg))
     with progress(desc=f"building {cfg.dataset_root.name}", unit="episode") as bar:
@@ -378,8 +418,15 @@ def provenance(cfg: BuildConfig, source: EpisodeSource | None = None) -> dict:
         if cfg.annotate
         else "none"
     )
-    settings["gripper_locator"] = cfg.gripper_locator.method
+    locator = cfg.gripper_locator
+    settings["gripper_locator"] = locator.method
+    if locator.method != "none":  # which mask pixel the detections took
+        settings["gripper_pixel_rule"] = locator.pixel_rule if locator.use_sam else "box"
     settings["object_detector"] = cfg.object_detector.method
+    if cfg.annotations.source != "none":
+        settings["annotations"] = f"{cfg.annotations.source} {cfg.annotations.tag} ({cfg.annotations.file()})"
+    if cfg.ecot_features.path is not None:
+        settings["ecot_features"] = str(cfg.ecot_features.path)
     return settings
 
 
@@ -391,6 +438,43 @@ def tallies(converted: list[dict]) -> dict[str, Counter]:
         "annotation_notes": Counter(item["annotation"] for item in converted if "annotation" in item),
         "objects_notes": Counter(item["objects"] for item in converted if "objects" in item),
         "ecot_unknown_frames": sum((Counter(item.get("ecot_unknown", {})) for item in converted), Counter()),
+        "release_counts": sum(
+            (Counter(item["release"]) for item in converted if "release" in item), Counter()
+        ),
+    }
+
+
+def _seen_keys(manifests: list[dict]) -> list[str]:
+    """The keys of the input episodes these parts read (converted, or skipped once read)."""
+    items = [item for m in manifests for item in m["converted"] + m["skipped"]]
+    return sorted({item["key"] for item in items if "key" in item})
+
+
+def _listed(values: list[str]) -> dict:
+    return {"count": len(values), "first": values[:LISTED]}
+
+
+def release_report(release: ReleaseLookup, converted: list[dict], seen: list[str], counts: Counter) -> dict:
+    """The report's `release` section: what the releases gave, what they lacked and what was rejected."""
+    indexes = {"emma_x": release.emma_x, "ecot_features": release.ecot}
+    files = {
+        name: {
+            "file": index.meta["source"],
+            **{k: int(index.meta[k]) for k in ("records", "rejected", "duplicates")},
+        }
+        for name, index in indexes.items()
+        if index is not None
+    }
+    rejected = [
+        line for index in indexes.values() if index is not None for line in index.unkeyed_rejections()
+    ]
+    return {
+        "files": files,
+        "frames": dict(counts),
+        "input_episodes_not_in_the_release": _listed([i["key"] for i in converted if "release" not in i]),
+        "release_trajectories_not_in_the_input": _listed(list(unmatched_trajectories(release, set(seen)))),
+        "rejected_without_a_trajectory_key": _listed(rejected),
+        "last_frame": LAST_FRAME_NOTE,
     }
 
 
@@ -401,9 +485,13 @@ def assemble(
     settings: dict,
     skipped: list[dict],
     counts: dict[str, Counter],
+    release: dict | None = None,
+    seen: list[str] | None = None,
+    statistics: Path | None = None,
 ) -> int:
-    """Merge parts (or shards) into `root` atomically, with `counts` (`tallies`) in the report; returns
-    the number of episodes in it."""
+    """Merge parts (or shards) into `root` atomically, with `counts` (`tallies`) and the `release`
+    section (`release_report`) in the report, the input's episode keys (`seen`) beside it and the
+    release's `statistics` in the metadata; returns the number of episodes in it."""
     with_data = [p for p in parts if (p / "meta" / "info.json").exists()]
     work = _partial(root)
     shutil.rmtree(work, ignore_errors=True)
@@ -413,6 +501,8 @@ def assemble(
         )
         finish_dataset(work)
         write_card(work, repo_id, settings)
+        if statistics is not None:
+            shutil.copyfile(statistics, work / RELEASE_STATISTICS)
     work.mkdir(parents=True, exist_ok=True)
     episodes = LeRobotDataset(repo_id, root=work).meta.total_episodes if with_data else 0
     report = {
@@ -423,7 +513,11 @@ def assemble(
         "skipped_episodes": skipped,
         **{name: dict(count) for name, count in counts.items()},
     }
-    (work / REPORT).write_text(json.dumps(report, indent=1))
+    if release is not None:
+        report["release"] = release
+    (work / REPORT).write_text(json.dumps(report, indent=1, ensure_ascii=False))
+    if seen is not None:
+        (work / SEEN_KEYS).write_text(json.dumps(seen))
     discard(root)  # a resumed run re-assembles from its parts
     os.replace(work, root)
     return episodes
@@ -440,12 +534,31 @@ def build(cfg: BuildConfig, source: EpisodeSource | None = None) -> BuildSummary
         report = read_report(root)  # finished earlier: nothing to resume
         return BuildSummary(root, report["converted"], report["skipped_episodes"])
     _prepare(cfg, parts_dir)
-    write_parts(cfg, parts_dir, source)
+    release = release_lookup(cfg)
+    write_parts(cfg, parts_dir, source, release)
     parts = _committed_parts(parts_dir)
     manifests = _manifests(parts)
     skipped = [item for m in manifests for item in m["skipped"]]
-    counts = tallies([item for m in manifests for item in m["converted"]])
-    converted = assemble(parts, root, cfg.repo_id, provenance(cfg, source), skipped, counts)
+    converted_items = [item for m in manifests for item in m["converted"]]
+    counts = tallies(converted_items)
+    seen = _seen_keys(manifests)
+    section = (
+        None
+        if release is None
+        else release_report(release, converted_items, seen, counts.pop("release_counts"))
+    )
+    statistics = cfg.annotations.statistics() if cfg.annotations.source != "none" else None
+    converted = assemble(
+        parts,
+        root,
+        cfg.repo_id,
+        provenance(cfg, source),
+        skipped,
+        counts,
+        section,
+        None if release is None else seen,
+        statistics,
+    )
     if converted:
         discard(parts_dir)  # everything is in the dataset now
     if cfg.push_to_hub and converted:
@@ -463,12 +576,48 @@ def read_report(root: Path) -> dict:
     return json.loads((root / REPORT).read_text())
 
 
-def merge(inputs: list[Path], output: Path, repo_id: str) -> BuildSummary:
-    """Combine shard datasets (each built with `build`) into one, with their reports merged."""
+def read_seen_keys(root: Path) -> list[str]:
+    return json.loads((root / SEEN_KEYS).read_text())
+
+
+def _merged_release(reports: list[dict], release: ReleaseLookup, seen: list[str]) -> dict:
+    """The shards' `release` sections as one, recounted against all the shards' input episodes."""
+    sections = [report.get("release", {}) for report in reports]
+    frames = sum((Counter(section.get("frames", {})) for section in sections), Counter())
+    merged = release_report(release, [], seen, frames)
+    lacking = [section.get("input_episodes_not_in_the_release", {}) for section in sections]
+    merged["input_episodes_not_in_the_release"] = {
+        "count": sum(part.get("count", 0) for part in lacking),
+        "first": [key for part in lacking for key in part.get("first", [])][:LISTED],
+    }
+    return merged
+
+
+def merge(
+    inputs: list[Path], output: Path, repo_id: str, release: ReleaseLookup | None = None
+) -> BuildSummary:
+    """Combine shard datasets (each built with `build`) into one, with their reports merged (with the
+    `release` section recounted over all shards when the build used one)."""
     reports = [read_report(path) for path in inputs]
     skipped = [item for report in reports for item in report["skipped_episodes"]]
     settings = {**reports[0]["settings"], "merged_from": [str(path) for path in inputs]}
     counts = {
-        name: sum((Counter(report.get(name, {})) for report in reports), Counter()) for name in tallies([])
+        name: sum((Counter(report.get(name, {})) for report in reports), Counter())
+        for name in tallies([])
+        if name != "release_counts"
     }
-    return BuildSummary(output, assemble(inputs, output, repo_id, settings, skipped, counts), skipped)
+    seen = sorted({key for path in inputs if (path / SEEN_KEYS).exists() for key in read_seen_keys(path)})
+    section = None if release is None else _merged_release(reports, release, seen)
+    statistics = next((p / RELEASE_STATISTICS for p in inputs if (p / RELEASE_STATISTICS).exists()), None)
+    converted = assemble(
+        inputs,
+        output,
+        repo_id,
+        settings,
+        skipped,
+        counts,
+        section,
+        None if release is None else seen,
+        statistics,
+    )
+    return BuildSummary(output, converted, skipped)

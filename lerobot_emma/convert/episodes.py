@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lerobot_emma.annotate import AnnotationRequest, AnnotatorConfig, annotate_many
+from lerobot_emma.annotate.release import ReleasedEpisode, ReleaseLookup, ReleaseMismatch
 from lerobot_emma.bridge import CorruptRecordError
 from lerobot_emma.convert.frames import SegmentText, camera_frames, episode_frames, relabel_actions
 from lerobot_emma.episode import Episode, EpisodeCandidate
@@ -24,11 +25,12 @@ from lerobot_emma.objects import ObjectDetectorConfig, detect_objects, load_obje
 
 
 class SkipEpisode(ValueError):
-    """An episode that cannot be converted; `category` groups the report's summary."""
+    """An episode that cannot be converted; `category` groups the report's summary, `key` is the
+    episode's (`Episode.key`) once it was read."""
 
-    def __init__(self, category: str, detail: str):
+    def __init__(self, category: str, detail: str, key: str | None = None):
         super().__init__(f"{category}: {detail}")
-        self.category = category
+        self.category, self.key = category, key
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,10 @@ class EpisodeSettings:
     action_mode: str
     skip_no_instruction: bool
     labels: LabelConfig
+    # Released annotations to match each episode against (`annotate.release`), and whether an episode
+    # they lack is skipped (else labelled and annotated here).
+    release: ReleaseLookup | None = None
+    skip_unreleased: bool = False
 
 
 @dataclass
@@ -54,6 +60,7 @@ class PreparedEpisode:
     gripper_note: str = ""
     annotation_note: str = ""  # what the annotator could not answer (the episode is still written)
     objects_note: str = ""  # why VISIBLE OBJECTS were not detected
+    release: ReleasedEpisode | None = None  # what released annotations fix (None: not in a release)
 
     def request(self) -> AnnotationRequest:
         return AnnotationRequest(
@@ -82,30 +89,48 @@ def load_episode(candidate: EpisodeCandidate, settings: EpisodeSettings) -> Epis
     except (ValueError, OSError) as error:  # length mismatch, unsafe pickle, missing file, bad JPEG, ...
         raise SkipEpisode("malformed episode", str(error)) from error
     if settings.skip_no_instruction and not episode.instruction.strip():
-        raise SkipEpisode("no language instruction", episode.key)
+        raise SkipEpisode("no language instruction", episode.key, episode.key)
     if settings.action_mode == "relabelled":
         try:
             episode = relabel_actions(episode)
         except ValueError as error:
-            raise SkipEpisode("invalid trajectory", f"{episode.key}: {error}") from error
+            raise SkipEpisode("invalid trajectory", f"{episode.key}: {error}", episode.key) from error
     return episode
+
+
+def _released(episode: Episode, settings: EpisodeSettings) -> ReleasedEpisode | None:
+    """The episode as the configured releases annotate it (None: no release, or not in it)."""
+    if settings.release is None:
+        return None
+    try:
+        released = settings.release.match(episode)
+    except ReleaseMismatch as error:
+        raise SkipEpisode("release mismatch", str(error), episode.key) from error
+    if released is None and settings.skip_unreleased:
+        raise SkipEpisode("not in the release", episode.key, episode.key)
+    return released
 
 
 def prepare(candidate: EpisodeCandidate, settings: EpisodeSettings) -> PreparedEpisode:
     episode = load_episode(candidate, settings)
+    released = _released(episode, settings)
+    if released is not None:
+        episode = released.episode
     try:
         images = camera_frames(episode, settings.cameras, settings.image_size)
     except ValueError as error:
         raise SkipEpisode("missing images", f"{episode.key}: {error}") from error
     if settings.labels.segmentation.source == "phases" and episode.phases is None:
         raise SkipEpisode("no phases", f"{episode.key}: segments=phases needs a recording with phases")
+    if released is not None and released.labels is not None:
+        return PreparedEpisode(candidate, episode, released.labels, images, release=released)
     try:
         labels = label_trajectory(
             episode.states, episode.actions, config=settings.labels, phases=episode.phases
         )
     except ValueError as error:  # NaN/inf, wrong shapes, length mismatch
-        raise SkipEpisode("invalid trajectory", f"{episode.key}: {error}") from error
-    return PreparedEpisode(candidate, episode, labels, images)
+        raise SkipEpisode("invalid trajectory", f"{episode.key}: {error}", episode.key) from error
+    return PreparedEpisode(candidate, episode, labels, images, release=released)
 
 
 def prepared_stream(
@@ -119,6 +144,7 @@ def prepared_stream(
 
 
 KNOWN_TRACK = "known track from the source (not localised)"
+RELEASE_TRACK = "the release's pixels (not localised)"
 
 
 def _load[C, D](load: Callable[[C], D], config: C, consequence: str) -> tuple[D | None, str]:
@@ -140,7 +166,9 @@ def gripper_stream(
     detector = functools.cache(lambda: _load(load_detector, config, "pixels left NaN"))
     for item in items:
         if isinstance(item, PreparedEpisode):
-            if item.episode.gripper_px is not None:
+            if item.release is not None and item.release.gripper_px is not None:
+                item.gripper_px, item.gripper_note = item.release.gripper_px, RELEASE_TRACK
+            elif item.episode.gripper_px is not None:
                 item.gripper_px, item.gripper_note = item.episode.gripper_px, KNOWN_TRACK
             elif config.method != "none":
                 model, failure = detector()
@@ -178,23 +206,23 @@ def objects_stream(
 def annotated_stream(
     items: Iterator[PreparedEpisode | SkippedEpisode], annotator: AnnotatorConfig | None
 ) -> Iterator[tuple[PreparedEpisode, list[dict]] | SkippedEpisode]:
-    """Frames of each episode in input order, with subtasks and reasons when an annotator is given; an
-    episode whose annotation fails is skipped, never written with wrong labels."""
+    """Frames of each episode in input order, with subtasks and reasons when an annotator is given (or a
+    release gives them); an episode whose annotation fails is skipped, never written with wrong labels."""
     if annotator is None:
         for item in items:
-            yield item if isinstance(item, SkippedEpisode) else (item, _frames(item, SegmentText()))
+            yield _unannotated(item)
         return
     waiting: deque[PreparedEpisode | SkippedEpisode] = deque()
 
     def requests() -> Iterator[AnnotationRequest]:
         for item in items:
             waiting.append(item)
-            if isinstance(item, PreparedEpisode):
+            if _needs_annotation(item):
                 yield item.request()
 
     for result in annotate_many(requests(), annotator):
-        while isinstance(waiting[0], SkippedEpisode):
-            yield waiting.popleft()
+        while not _needs_annotation(waiting[0]):
+            yield _unannotated(waiting.popleft())
         item = waiting.popleft()
         if result.ok:
             if result.move_error:
@@ -205,8 +233,25 @@ def annotated_stream(
             yield SkippedEpisode(
                 item.candidate, SkipEpisode("annotation failed", f"{item.episode.key}: {result.error}")
             )
-    yield from waiting  # skipped episodes after the last annotated one
+    for item in waiting:  # those after the last annotated one
+        yield _unannotated(item)
+
+
+def _needs_annotation(item: PreparedEpisode | SkippedEpisode) -> bool:
+    return isinstance(item, PreparedEpisode) and not (item.release and item.release.annotated)
+
+
+def _unannotated(
+    item: PreparedEpisode | SkippedEpisode,
+) -> tuple[PreparedEpisode, list[dict]] | SkippedEpisode:
+    """A skipped episode as it is; a prepared one with the release's subtasks and reasons, or none."""
+    if isinstance(item, SkippedEpisode):
+        return item
+    released = item.release if item.release and item.release.annotated else None
+    text = SegmentText(released.subtasks, released.reasons) if released else SegmentText()
+    return item, _frames(item, text)
 
 
 def _frames(item: PreparedEpisode, text: SegmentText) -> list[dict]:
-    return episode_frames(item.episode, item.labels, item.images, text, item.gripper_px)
+    frames = episode_frames(item.episode, item.labels, item.images, text, item.gripper_px)
+    return frames if item.release is None else item.release.apply(frames)

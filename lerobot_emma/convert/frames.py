@@ -36,18 +36,7 @@ def relabel_actions(episode: Episode) -> Episode:
     movement[:, 3:] = (movement[:, 3:] + np.pi) % (2 * np.pi) - np.pi
     gripper = binarize_gripper(episode.actions[:-1, 6])
     actions = np.column_stack([movement, gripper]).astype(np.float32)
-    return replace(
-        episode,
-        states=episode.states[:-1],
-        actions=actions,
-        images={name: frames[:-1] for name, frames in episode.images.items()},
-        steps=episode.steps[:-1],
-        gripper_px=None if episode.gripper_px is None else episode.gripper_px[:-1],
-        phases=None if episode.phases is None else episode.phases[:-1],
-        object_boxes=None
-        if episode.object_boxes is None
-        else {name: boxes[:-1] for name, boxes in episode.object_boxes.items()},
-    )
+    return replace(episode.take(slice(0, -1)), actions=actions)
 
 
 def extra_features(episode: Episode) -> dict[str, dict]:
@@ -75,6 +64,9 @@ def camera_frames(
         name: episode.images[name] if image_size is None else resize_frames(episode.images[name], image_size)
         for name in cameras
     }
+
+
+NAN_PX = np.full(2, np.nan, dtype=np.float32)
 
 
 def episode_frames(
@@ -106,7 +98,11 @@ def episode_frames(
                 schema.SUBTASK: subtasks[t],
                 schema.REASON: reasons[t],
                 schema.GRIPPER_PX: gripper_px[t].astype(np.float32),
-                schema.LOOKAHEAD_GRIPPER_PX: gripper_px[target].astype(np.float32),
+                # a release's last segment looks at its last frame, which it has no sample for (not here)
+                schema.LOOKAHEAD_GRIPPER_PX: (gripper_px[target] if target < length else NAN_PX).astype(
+                    np.float32
+                ),
+                **dict.fromkeys(schema.RELEASE_COLUMNS, ""),
                 schema.SOURCE_FILE: episode.source,
                 schema.SOURCE_EPISODE_ID: np.array([episode.episode_id], dtype=np.int64),
                 schema.SOURCE_STEP: np.array([episode.steps[t]], dtype=np.int64),
@@ -133,8 +129,11 @@ def ecot_columns(
     if text.move_reasons and len(text.move_reasons) != length:
         raise ValueError(f"{len(text.move_reasons)} move reasons for {length} frames")
     return {
+        schema.ECOT_TASK: [episode.instruction] * length,
         schema.ECOT_PLAN: plan,
         schema.ECOT_VISIBLE_OBJECTS: _visible_objects(episode.object_boxes, length),
+        schema.ECOT_SUBTASK_REASON: _per_frame(text.reasons, labels, "reasons"),
+        schema.ECOT_SUBTASK: _per_frame(text.subtasks, labels, "subtasks"),
         schema.ECOT_MOVE_REASON: list(text.move_reasons) or unknown,
         schema.ECOT_MOVE: ecot.move_primitives(episode.states) if length > 1 else unknown,
         schema.ECOT_GRIPPER_POSITION: ecot.gripper_tracks(gripper_px),

@@ -27,7 +27,7 @@ from datatrove.executor import LocalPipelineExecutor, SlurmPipelineExecutor
 from datatrove.pipeline.base import PipelineStep
 
 from lerobot_emma.annotate import AnnotatorConfig
-from lerobot_emma.convert.builder import REPORT, BuildConfig, build, discard, merge, push
+from lerobot_emma.convert.builder import REPORT, BuildConfig, build, discard, merge, push, release_lookup
 
 STEPS = ("shards", "merge", "push")
 
@@ -110,7 +110,7 @@ class MergeShards(_BuildStep):
         unfinished = [root.name for root in roots if not (root / REPORT).exists()]
         if unfinished:
             raise RuntimeError(f"shards not finished, cannot merge: {unfinished}")
-        summary = merge(roots, self.cfg.root, self.cfg.repo_id)
+        summary = merge(roots, self.cfg.root, self.cfg.repo_id, release_lookup(self.cfg))
         self.stat_update("converted", value=summary.converted)
 
 

@@ -1,8 +1,9 @@
 """Gripper detection in camera frames: OWLv2 finds the gripper box from a text query, SAM segments it.
 
 ECoT's recipe (OWL-ViT + SAM, then a state->pixel fit) with OWLv2, the better open-vocabulary detector in
-transformers. The pixel is the SAM mask centroid (the box centre when SAM is off or its mask is empty);
-frames whose best box scores under the threshold are NaN, for the projection fit to fill.
+transformers. The pixel is taken from the SAM mask by `pixel_rule` (`pixel_rule.py`: ECoT's bottom-right
+point by default, or the centroid, which falls back to the box centre for an empty mask); without SAM it
+is the box centre. Frames whose best box scores under the threshold are NaN, for the track to fill.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from typing import Protocol
 import numpy as np
 import torch
 from transformers import Owlv2ForObjectDetection, Owlv2Processor, SamModel, SamProcessor
+
+from lerobot_emma.gripper.pixel_rule import PIXEL_RULES, mask_pixel
 
 DEFAULT_QUERY = "the black robotic gripper"
 DEFAULT_OWL = "google/owlv2-base-patch16-ensemble"
@@ -40,7 +43,7 @@ class GripperDetector(Protocol):
 
 
 class OwlSamDetector:
-    """OWLv2 text-queried box, optionally refined to a SAM mask centroid; batched over frames."""
+    """OWLv2 text-queried box, optionally refined to a pixel of its SAM mask; batched over frames."""
 
     def __init__(
         self,
@@ -52,11 +55,15 @@ class OwlSamDetector:
         score_threshold: float = 0.1,
         batch_size: int = 8,
         device: str = "cpu",
+        pixel_rule: str = "ecot",
     ) -> None:
         if (sam_model is None) != (sam_processor is None):
             raise ValueError("give both sam_model and sam_processor, or neither")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if pixel_rule not in PIXEL_RULES:
+            raise ValueError(f"pixel_rule must be one of {PIXEL_RULES}, got {pixel_rule!r}")
+        self.pixel_rule = pixel_rule
         self.owl_model, self.owl_processor = owl_model.to(device).eval(), owl_processor
         self.sam_model = None if sam_model is None else sam_model.to(device).eval()
         self.sam_processor = sam_processor
@@ -110,8 +117,8 @@ class OwlSamDetector:
         boxes[~found] = np.nan
         pixels = np.column_stack([boxes[:, 0] + boxes[:, 2], boxes[:, 1] + boxes[:, 3]]) / 2
         if self.sam_model is not None and found.any():
-            centroids = self._mask_centroids(frames[found], boxes[found])
-            pixels[found] = np.where(np.isfinite(centroids), centroids, pixels[found])
+            from_masks = self._mask_pixels(frames[found], boxes[found])
+            pixels[found] = np.where(np.isfinite(from_masks), from_masks, pixels[found])
         return pixels.astype(np.float32), boxes.astype(np.float32), scores.astype(np.float32)
 
     @torch.inference_mode()
@@ -154,8 +161,9 @@ class OwlSamDetector:
         corners *= np.array([side / frame_w, side / frame_h, side / frame_w, side / frame_h])
         return np.clip(corners, 0.0, 1.0), scores
 
-    def _mask_centroids(self, frames: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """SAM mask centroid (fractions) for each frame prompted with its box; NaN where the mask is empty."""
+    def _mask_pixels(self, frames: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """The `pixel_rule` pixel (fractions) of the SAM mask of each frame prompted with its box (the
+        centroid rule gives NaN for an empty mask, ECoT's a pixel up-left of the frame)."""
         frame_h, frame_w = frames.shape[1:3]
         box_px = boxes * np.array([frame_w, frame_h, frame_w, frame_h])
         inputs = self.sam_processor(
@@ -167,9 +175,5 @@ class OwlSamDetector:
         masks = self.sam_processor.image_processor.post_process_masks(
             outputs.pred_masks.cpu(), inputs["original_sizes"].cpu(), inputs["reshaped_input_sizes"].cpu()
         )
-        centroids = np.full((len(frames), 2), np.nan)
-        for i, mask in enumerate(masks):
-            rows, cols = np.nonzero(mask[0, 0].numpy())
-            if len(rows):  # pixel i covers [i, i + 1): its centre is i + 0.5
-                centroids[i] = ((cols.mean() + 0.5) / frame_w, (rows.mean() + 0.5) / frame_h)
-        return centroids
+        size = np.array([frame_w, frame_h], dtype=np.float64)
+        return np.array([np.array(mask_pixel(mask[0, 0].numpy(), self.pixel_rule)) / size for mask in masks])

@@ -1,7 +1,14 @@
-"""Gripper pixel track of an episode: none, raw detections, or detections fitted to a projection of the state.
+"""Gripper pixel track of an episode: none, raw detections, ECoT's track, or detections fitted to our
+projection of the state.
 
 This fills `observation.emma.gripper_px`: (x, y) fractions of image width/height, NaN where unknown. A
 dataset build must never stop here, so missing weights or frames give NaN tracks whose `note` says why.
+
+Which one a dataset should use: Emma-X's released CURRENT GRIPPER pixels and ECoT's GRIPPER POSITION are
+ECoT's track (`ecot_track.py`) over ECoT's mask pixel (`pixel_rule.py`), so `method="ecot"` with
+`pixel_rule="ecot"` (the defaults) gives the pixels those formats were trained on. `projection` is ours: a
+full projective camera, optionally shared by a scene's episodes, and closer to the truth under Bridge's
+close-up perspective (`scripts/bench_gripper_track.py` measures both).
 """
 
 from __future__ import annotations
@@ -13,12 +20,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from lerobot_emma.episode import Episode
+from lerobot_emma.gripper.ecot_track import ecot_track
+from lerobot_emma.gripper.pixel_rule import PIXEL_RULES
 from lerobot_emma.gripper.projection import KINDS, ProjectionFit, RansacConfig, fit_scene_projection
 
 if TYPE_CHECKING:
     from lerobot_emma.gripper.detector import GripperDetector
 
-METHODS = ("none", "projection", "detector")
+METHODS = ("none", "ecot", "projection", "detector")
 FIT_SCOPES = ("episode", "scene")
 
 
@@ -26,13 +35,19 @@ FIT_SCOPES = ("episode", "scene")
 class GripperLocatorConfig:
     """How `locate_gripper` finds the gripper."""
 
-    # "none": all NaN; "detector": raw per-frame detections; "projection": detections fitted to a
-    # state->pixel projection, which gives every frame a position (also occluded / missed ones).
-    method: str = "none"
+    # "none": all NaN; "detector": raw per-frame detections; "ecot": ECoT's track (missed frames filled
+    # from the nearest detected one, an affine RANSAC fit per episode, every frame predicted, truncated to
+    # ints: what Emma-X's and ECoT's released pixels are); "projection": our fit of a state->pixel camera
+    # (`projection`, `fit_scope`, `ransac_*` below), which gives every frame a position too.
+    method: str = "ecot"
     query: str = "the black robotic gripper"  # OWLv2 text query (ECoT's)
     owl_model: str = "google/owlv2-base-patch16-ensemble"  # Hub id or local folder
     sam_model: str = "facebook/sam-vit-base"  # Hub id or local folder
-    use_sam: bool = True  # False: the pixel is the box centre, not the SAM mask centroid
+    use_sam: bool = True  # False: the pixel is the box centre, whatever `pixel_rule`
+    # How a SAM mask becomes one pixel: "ecot" (ECoT's `mask_to_pos_naive`: the bottom-right-most mask
+    # pixel moved up-left by width/16 and height/24, as Emma-X's and ECoT's pixels were made) or
+    # "centroid" (the mask's centre of mass; the box centre for an empty mask). `pixel_rule.py`.
+    pixel_rule: str = "ecot"
     score_threshold: float = 0.1  # OWLv2 sigmoid score under which a frame counts as not detected
     batch_size: int = 8  # frames per detector forward pass
     device: str = "cpu"  # torch device of the detector, e.g. "cuda"
@@ -53,6 +68,7 @@ class GripperLocatorConfig:
     def __post_init__(self) -> None:
         for name, value, choices in (
             ("method", self.method, METHODS),
+            ("pixel_rule", self.pixel_rule, PIXEL_RULES),
             ("projection", self.projection, KINDS),
             ("fit_scope", self.fit_scope, FIT_SCOPES),
         ):
@@ -93,6 +109,7 @@ def load_detector(config: GripperLocatorConfig) -> GripperDetector:
         score_threshold=config.score_threshold,
         batch_size=config.batch_size,
         device=config.device,
+        pixel_rule=config.pixel_rule,
     )
 
 
@@ -176,6 +193,16 @@ def _project_scene(
     return tracks
 
 
+def _ecot_track(episode: Episode, detections: np.ndarray, size: tuple[int, int]) -> GripperTrack:
+    """ECoT's track of one episode, from its (T, 2) fraction detections on frames of `size` (H, W)."""
+    scale = np.array([size[1], size[0]], dtype=np.float64)
+    detected = np.isfinite(detections).all(axis=1)
+    track = ecot_track(episode.states[:, :3], detections * scale)
+    if track.pixels is None:
+        return GripperTrack(np.full((len(episode), 2), np.nan, np.float32), detected, None, track.note)
+    return GripperTrack((track.pixels / scale).astype(np.float32), detected, None, track.note)
+
+
 def locate_grippers(
     episodes: Sequence[Episode],
     camera: str = "image_0",
@@ -183,7 +210,8 @@ def locate_grippers(
     detector: GripperDetector | None = None,
     detections: Sequence[np.ndarray | None] | None = None,
 ) -> list[GripperTrack]:
-    """Gripper tracks of several episodes; with `fit_scope="scene"` episodes sharing `source` share a fit.
+    """Gripper tracks of several episodes; with `method="projection"` and `fit_scope="scene"` episodes
+    sharing `source` share a fit (ECoT's track is always per episode).
 
     `detections`: per-episode (T, 2) fractions (NaN = missed) to use instead of running a detector.
     `detector`: any `GripperDetector`; by default the config's OWLv2 + SAM is loaded (once).
@@ -196,6 +224,11 @@ def locate_grippers(
         _nan_track(len(e), note) if f is None else None
         for e, f, note in zip(episodes, found, notes, strict=True)
     ]
+    if config.method == "ecot":
+        for i, f in enumerate(found):
+            if f is not None:
+                tracks[i] = _ecot_track(episodes[i], f, _image_hw(episodes[i], camera, config))
+        return tracks
     if config.method == "detector":
         for i, f in enumerate(found):
             if f is not None:

@@ -21,9 +21,9 @@ Python list, `[x_t, y_t, ..., x_t+4, y_t+4]`, the last pair repeated past the en
 VISIBLE OBJECTS: `name [x0, y0, x1, y1]` per box, joined by `", "`, ints on the 256-px frame (§4.2).
 
 A value that cannot be known (an unlocated gripper pixel, no boxes) is ECoT's own empty value `""` (§3.3,
-§4.2), never an invented one. ECoT fills unlocated pixels from the nearest located frame (§3.2); our
-gripper column keeps what the locator knows, and a track that needs an unknown or off-image pixel is left
-empty instead.
+§4.2), never an invented one. Filling unlocated frames is the gripper stage's job (its `ecot` method fills
+them from the nearest detected frame, as ECoT does, §3.2); here a track that needs an unknown pixel is
+left empty. A pixel off the image is written as it is, as ECoT writes whatever its fit predicts.
 """
 
 from __future__ import annotations
@@ -93,25 +93,25 @@ def plan_per_frame(subtasks: Sequence[str], segment_ids: Sequence[int]) -> list[
     return [remaining[int(s)] for s in segment_ids]
 
 
-def gripper_pixels(gripper_px: np.ndarray) -> np.ndarray:
+def gripper_pixels(gripper_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(T, 2) gripper positions as fractions of width and height -> (T, 2) int pixels on the 256 grid,
-    -1 where unknown (NaN) or off the image."""
+    truncated toward zero and not clamped, and (T,) whether each is known (not NaN)."""
     px = np.asarray(gripper_px, dtype=np.float64) * IMAGE_SIZE
-    inside = np.isfinite(px).all(axis=1) & (px >= 0).all(axis=1) & (px < IMAGE_SIZE).all(axis=1)
-    out = np.full(px.shape, -1, dtype=np.int64)
-    out[inside] = np.trunc(px[inside]).astype(np.int64)
-    return out
+    known = np.isfinite(px).all(axis=1)
+    out = np.zeros(px.shape, dtype=np.int64)
+    out[known] = np.trunc(px[known]).astype(np.int64)
+    return out, known
 
 
 def gripper_tracks(gripper_px: np.ndarray) -> list[str]:
     """One GRIPPER POSITION value per frame from (T, 2) image fractions (NaN = unknown): ECoT's list of
-    this frame's pixel and the next 4, or `""` when one of them is unknown or off the image."""
-    pixels = gripper_pixels(gripper_px)
+    this frame's pixel and the next 4, or `""` when one of them is unknown."""
+    pixels, known = gripper_pixels(gripper_px)
     last = len(pixels) - 1
     tracks = []
     for t in range(len(pixels)):
-        window = pixels[[min(t + k, last) for k in range(GRIPPER_LOOKAHEAD)]]
-        tracks.append(MISSING if (window < 0).any() else str([int(v) for v in window.reshape(-1)]))
+        window = [min(t + k, last) for k in range(GRIPPER_LOOKAHEAD)]
+        tracks.append(str([int(v) for v in pixels[window].reshape(-1)]) if known[window].all() else MISSING)
     return tracks
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import bisect
 import functools
+import json
 import operator
 import re
 from collections.abc import Sequence
@@ -33,9 +34,11 @@ from lerobot_emma.labels.motion import MotionPlan, parse_motion_plan
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 
 COT_FORMATS: tuple[str, ...] = ("emma_x", "ecot", "openvla")
+# Which tokens carry the loss. `release`: as each format's authors trained it (`prompt_in_loss`);
+# `answer`: the target only, the prompt masked, for every format.
+LABEL_MASKS = ("release", "answer")
 ACTION_DIM = 7
 EMMA_GRID = 224  # CURRENT / NEXT GRIPPER pixels (off-frame points fall off it, written as they are)
-ECOT_GRID = 256  # GRIPPER POSITION pixels
 EMMA_TAGS = ("REASONING", "SUBTASK", "NEXT GRIPPER", "MOVEMENT", "POLICIES")
 ECOT_TAGS = (
     "TASK",
@@ -79,7 +82,10 @@ class CotFields:
 
     `gripper_next` is the look-ahead pixel on the 224 grid (unclamped, as the release writes it);
     `actions` are groups of 7 bins (0..255).
-    The ECoT-only fields: `gripper_positions` are 256-grid pixels (none: ECoT's empty value),
+    `head`, when set, is the Emma-X text before `POLICIES:` as a source wrote it (a release sample the
+    fields cannot render), used instead of the REASONING ... MOVEMENT blocks.
+    The ECoT-only fields: `gripper_positions` are 256-grid pixels, unclamped as ECoT's fit writes them
+    (none: ECoT's empty value),
     `visible_objects` the rendered `name [x0, y0, x1, y1], ...` string, `move` the move primitive.
     """
 
@@ -88,6 +94,7 @@ class CotFields:
     gripper_next: tuple[int, int] | None = None
     movement: str = ""
     actions: list[list[int]] = field(default_factory=list)
+    head: str | None = None
     task: str = ""
     plan: str = ""
     visible_objects: str = ""
@@ -129,6 +136,44 @@ def _check_format(cot_format: str) -> None:
         raise ValueError(f"unknown cot_format {cot_format!r}; choose one of {COT_FORMATS}")
 
 
+def prompt_in_loss(cot_format: str, label_mask: str) -> bool:
+    """Whether the prompt's ids are labels too.
+
+    Under `release` only ECoT's are: its labels equal its input ids, the Vicuna system prompt and the user
+    turn included (`../shared/reference/ecot.md` §1.4). Emma-X masks the prompt up to `Out:` (`mask_inst`,
+    emma_x.md §7) and OpenVLA trains only its action ids and EOS (openvla.md), which is what the target
+    after our inference prompt holds for both. `answer` masks the prompt for every format.
+    """
+    _check_format(cot_format)
+    if label_mask not in LABEL_MASKS:
+        raise ValueError(f"unknown label_mask {label_mask!r}; choose one of {LABEL_MASKS}")
+    return label_mask == "release" and cot_format == "ecot"
+
+
+def parse_policy_bins(text: str, n_bins: int = 256) -> list[list[int]]:
+    """A POLICIES block's bins as a dataset stores them (`schema.POLICY_BINS`: JSON `[[7 bins], ...]`);
+    `ValueError` unless it is one or more groups of 7 ints in 0..n_bins-1."""
+    try:
+        groups = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"policy bins are not JSON: {text[:60]!r} ({error})") from None
+    valid = (
+        isinstance(groups, list)
+        and groups
+        and all(
+            isinstance(g, list)
+            and len(g) == ACTION_DIM
+            and all(type(b) is int and 0 <= b < n_bins for b in g)
+            for g in groups
+        )
+    )
+    if not valid:
+        raise ValueError(
+            f"policy bins must be groups of {ACTION_DIM} ints in 0..{n_bins - 1}, got {text[:60]!r}"
+        )
+    return groups
+
+
 def bins_to_ids(bins: Sequence[int], action_tokenizer: ActionTokenizer) -> list[int]:
     """Bins 0..n_bins-1 -> action ids (`vocab_size - 1 - bin`); `ValueError` outside the range."""
     out = []
@@ -162,7 +207,7 @@ def _emma_head(fields: CotFields, ablations: Ablations) -> str:
             raise ValueError(
                 "gripper_next is None but the NEXT GRIPPER block is on (without_lookahead_gripper)"
             )
-        _check_point(fields.gripper_next, None, "gripper_next")  # unclamped, as the release writes it
+        _check_point(fields.gripper_next, "gripper_next")  # unclamped, as the release writes it
         blocks.append(f"NEXT GRIPPER: {_point(fields.gripper_next)}\n")
     if not ablations.without_motion_plan:
         blocks.append(f"MOVEMENT:\n{fields.movement}\n")
@@ -171,7 +216,7 @@ def _emma_head(fields: CotFields, ablations: Ablations) -> str:
 
 def _ecot_tag_values(fields: CotFields, ablations: Ablations) -> list[tuple[str, str]]:
     for xy in fields.gripper_positions:
-        _check_point(xy, ECOT_GRID, "gripper_positions")
+        _check_point(xy, "gripper_positions")
     flat = ", ".join(str(int(v)) for xy in fields.gripper_positions for v in xy)
     pairs = [
         ("TASK", fields.task),
@@ -203,15 +248,14 @@ def _ecot_head(fields: CotFields, ablations: Ablations) -> str:
     return text.removeprefix("TASK: ")
 
 
-def _check_point(xy: Sequence[int], grid: int | None, name: str) -> None:
-    """Two ints, each in [0, grid) unless `grid` is None."""
+def _check_point(xy: Sequence[int], name: str) -> None:
+    """Two ints (any: the releases write off-frame points unclamped)."""
     try:
         values = [operator.index(v) for v in xy]
     except TypeError:
         values = []
-    if len(values) != 2 or not (grid is None or all(0 <= v < grid for v in values)):
-        bounds = "" if grid is None else f" in [0, {grid})"
-        raise ValueError(f"{name} must be two ints{bounds}, got {xy!r}")
+    if len(values) != 2:
+        raise ValueError(f"{name} must be two ints, got {xy!r}")
 
 
 def _segments(
@@ -228,7 +272,10 @@ def _segments(
         return [groups[0]]
     if cot_format == "ecot":
         return [_ecot_head(fields, ablations), groups[0]]
-    segments: list[str | tuple[int, ...]] = [_emma_head(fields, ablations)]
+    if fields.head is not None and ablations != Ablations():
+        raise ValueError("a verbatim head cannot be ablated: its blocks are not known apart")
+    head = _emma_head(fields, ablations) if fields.head is None else fields.head + "POLICIES:\n"
+    segments: list[str | tuple[int, ...]] = [head]
     for index, group in enumerate(groups):
         segments += [";", group] if index else [group]
     return segments
@@ -337,15 +384,16 @@ def _parse_point(value: str | None, name: str, problems: list[str]) -> tuple[int
 
 
 def _parse_points(value: str | None, problems: list[str]) -> list[tuple[int, int]] | None:
-    """ECoT's flat `[x0, y0, x1, y1, ...]` on the 256 grid; `""` (its value for no track) is no points."""
+    """ECoT's flat `[x0, y0, x1, y1, ...]` on the 256 grid, any ints of up to 6 digits (its fit's pixels
+    are unclamped); `""` (its value for no track) is no points."""
     if value is None:
         return None
     if not value:
         return []
     match = _POINTS_RE.match(value)
     numbers = [int(v) for v in match.group(1).split(",")] if match and match.group(1) else []
-    if match is None or len(numbers) % 2 or not all(0 <= v < ECOT_GRID for v in numbers):
-        problems.append(f"GRIPPER POSITION is not a list of {ECOT_GRID}-grid points: {value[:40]!r}")
+    if match is None or len(numbers) % 2:
+        problems.append(f"GRIPPER POSITION is not a list of [x, y] points: {value[:40]!r}")
         return None
     return list(zip(numbers[::2], numbers[1::2], strict=True))
 

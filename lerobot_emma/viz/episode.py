@@ -19,11 +19,12 @@ class EpisodeView:
     states: np.ndarray  # (T, 7)
     actions: np.ndarray  # (T, 7)
     segment_ids: np.ndarray  # (T,)
-    lookahead: np.ndarray  # (T,) frame index
+    lookahead: np.ndarray  # (T,) frame index; the episode's length where the target is past its last frame
     motion_plans: list[str]
     subtasks: list[str]
     reasons: list[str]
     gripper_px: np.ndarray  # (T, 2) image fractions, NaN = unknown
+    lookahead_px: np.ndarray  # (T, 2) the gripper at each frame's look-ahead target, NaN = unknown
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -85,4 +86,5 @@ def load_episode(dataset: str, episode: int, camera: str = "image_0") -> Episode
         subtasks=[row[schema.SUBTASK] for row in rows],
         reasons=[row[schema.REASON] for row in rows],
         gripper_px=column(schema.GRIPPER_PX).astype(np.float32),
+        lookahead_px=column(schema.LOOKAHEAD_GRIPPER_PX).astype(np.float32),
     )

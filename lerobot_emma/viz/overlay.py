@@ -76,7 +76,7 @@ def render_frame(view: EpisodeView, t: int, size: int = 384) -> Image.Image:
         view.frames[t],
         size,
         now=view.gripper_px[t],
-        target=view.gripper_px[view.lookahead[t]],
+        target=view.lookahead_px[t],
         colour=segment_colour(segment),
         chip=chip,
         lines=_caption(view, t, size),

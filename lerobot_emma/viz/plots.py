@@ -32,7 +32,7 @@ def segment_plot(view: EpisodeView, out: Path) -> Path:
         span = np.r_[rows, rows[-1] + 1] if rows[-1] + 1 < len(view) else rows  # join to the next segment
         path.plot(*xyz[span].T, color=_rgb(segment), lw=2, label=f"segment {segment + 1}")
         path.scatter(*xyz[rows].T, color=_rgb(segment), s=12)
-    targets = np.unique(view.lookahead)
+    targets = np.unique(view.lookahead[view.lookahead < len(view)])  # a target past the end is not drawn
     path.scatter(*xyz[targets].T, marker="*", s=160, color="black", label="look-ahead targets")
     path.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)", title=view.task)
     path.legend(loc="upper left", fontsize="small")

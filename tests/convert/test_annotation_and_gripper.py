@@ -10,8 +10,10 @@ from vlm_fixtures import FakeVLM, Reply, segment_count, valid_answer
 
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
-from lerobot_emma.convert import BuildConfig, build, read_report
+from lerobot_emma.convert import BuildConfig, build, episodes, read_report
 from lerobot_emma.gripper import GripperLocatorConfig
+from lerobot_emma.gripper.detector import Detections
+from lerobot_emma.gripper.ecot_track import ecot_track
 
 
 def _rows(root: Path) -> list[dict]:
@@ -99,3 +101,34 @@ def test_without_detector_weights_gripper_pixels_stay_nan_with_the_reason(
     assert report["settings"]["gripper_locator"] == "projection"
     [(note, count)] = report["gripper_notes"].items()
     assert note.startswith("no detector weights available: pixels left NaN") and count == 2
+
+
+class _Sweep:
+    """A detector that finds the gripper on a sweep across the frame and misses every fourth frame."""
+
+    def detect(self, frames: np.ndarray) -> Detections:
+        t = np.arange(len(frames), dtype=np.float32)
+        pixels = np.column_stack([0.2 + 0.05 * t, 0.7 - 0.03 * t]).astype(np.float32)
+        pixels[::4] = np.nan
+        return Detections(pixels, np.full((len(t), 4), np.nan, np.float32), np.ones(len(t), np.float32))
+
+
+def test_the_default_locator_writes_ecots_track_and_the_card_names_the_pixel_rule(
+    bridge_rlds_sample: Path, tmp_path: Path, monkeypatch
+):
+    monkeypatch.setattr(episodes, "load_detector", lambda config: _Sweep())
+    root = tmp_path / "ds"
+    build(BuildConfig(data_dir=bridge_rlds_sample, root=root, limit=2, use_videos=False))
+    rows = _rows(root)
+    for index in {int(row["episode_index"]) for row in rows}:
+        frames = [row for row in rows if int(row["episode_index"]) == index]
+        states = np.stack([row[schema.STATE].numpy() for row in frames])
+        size = frames[0]["observation.images.image_0"].shape[-1]  # the sample's 64-px frames
+        expected = ecot_track(states[:, :3], _Sweep().detect(np.zeros((len(frames), 1, 1, 3))).pixels * size)
+        got = np.stack([row[schema.GRIPPER_PX].numpy() for row in frames]) * size
+        np.testing.assert_allclose(got, expected.pixels, atol=1e-4)
+    report = read_report(root)
+    assert report["settings"]["gripper_locator"] == "ecot"
+    assert report["settings"]["gripper_pixel_rule"] == "ecot"
+    assert all(note.startswith("ecot track:") for note in report["gripper_notes"])
+    assert "`gripper_pixel_rule`: `ecot`" in (root / "README.md").read_text()

@@ -14,13 +14,9 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from dataset_rows import assert_same_rows
 
-from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
 from lerobot_emma.convert import BuildConfig, build
 from lerobot_emma.convert.cli import main
@@ -30,29 +26,6 @@ pytest.importorskip("datatrove", reason="the scale extra is not installed: pip i
 from lerobot_emma.convert.scale import shards_root, task_annotator
 
 REPO = "local/bridge_emma"
-# Counters that follow the order episodes were merged in, not their content (the task's text is compared).
-ORDER_FREE = ("index", "episode_index", "task_index")
-PROVENANCE = [schema.SOURCE_FILE, schema.SOURCE_EPISODE_ID, schema.SOURCE_STEP]
-
-
-def _rows(root: Path) -> pa.Table:
-    """Every frame of a dataset with its task's text, in provenance order (source file, episode, step)."""
-    table = pa.concat_tables([pq.read_table(path) for path in sorted((root / "data").rglob("*.parquet"))])
-    tasks = LeRobotDataset(REPO, root=root).meta.tasks
-    text = dict(zip(tasks["task_index"], tasks.index, strict=True))
-    table = table.append_column("task", pa.array([text[i] for i in table["task_index"].to_pylist()]))
-    return table.sort_by([(name, "ascending") for name in PROVENANCE])
-
-
-def _assert_same_rows(found: Path, expected: Path) -> None:
-    """Every column but the global counters equal, frame by frame (NaN equals NaN), and LeRobot loads it."""
-    left, right = _rows(found), _rows(expected)
-    assert sorted(left.column_names) == sorted(right.column_names)
-    assert left.num_rows == right.num_rows
-    for name in right.column_names:
-        if name not in ORDER_FREE:
-            np.testing.assert_equal(left[name].to_pylist(), right[name].to_pylist(), err_msg=name)
-    LeRobotDataset(REPO, root=found)[0]
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +44,7 @@ def test_local_executor_4_tasks_2_workers_equals_a_single_process_build(
 ):
     root = tmp_path / "ds"
     assert main(_args(bridge_rlds_sample, root, "--executor=local", "--workers=2")) == 0
-    _assert_same_rows(root, single_process)
+    assert_same_rows(root, single_process, REPO)
     completions = root.with_name("ds.datatrove") / "shards-of-00004" / "completions"
     assert sorted(p.name for p in completions.iterdir()) == ["00000", "00001", "00002", "00003"]
     assert json.loads((root / "emma_build_report.json").read_text())["converted"] == 25
@@ -120,7 +93,7 @@ def test_a_worker_killed_mid_task_is_finished_by_rerunning_the_same_command(
     finished_at = {rank: path.stat().st_mtime_ns for rank, path in reports.items()}
 
     assert main(args) == 0  # the same command again
-    _assert_same_rows(root, single_process)  # nothing lost, nothing duplicated
+    assert_same_rows(root, single_process, REPO)  # nothing lost, nothing duplicated
     for rank, path in reports.items():  # the finished tasks were not redone
         assert path.stat().st_mtime_ns == finished_at[rank]
     for rank in midway:  # the killed ones finished their own shard, each episode once
@@ -215,7 +188,7 @@ def test_slurm_executor_submits_dependent_job_arrays(
         '--slurm.sbatch_args={"account": "emma"}',
     )
     assert main(args) == 0
-    _assert_same_rows(root, single_process)  # every array task ran the real build, then the merge
+    assert_same_rows(root, single_process, REPO)  # every array task ran the real build, then the merge
 
     jobs = _jobs(fake_slurm)
     main_jobs = [job for job in jobs if "launch_pickled_pipeline" in job["script"]]

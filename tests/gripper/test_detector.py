@@ -20,7 +20,7 @@ def _in_unit_or_nan(values: np.ndarray) -> bool:
 @pytest.mark.parametrize("use_sam", [False, True])
 def test_every_frame_detected_at_threshold_zero(tiny_owl, tiny_sam, use_sam):
     sam = tiny_sam if use_sam else (None, None)
-    detector = OwlSamDetector(*tiny_owl, *sam, score_threshold=0.0, batch_size=2)
+    detector = OwlSamDetector(*tiny_owl, *sam, score_threshold=0.0, batch_size=2, pixel_rule="centroid")
     found = detector.detect(_frames(5))
     assert found.pixels.shape == (5, 2) and found.boxes.shape == (5, 4) and found.scores.shape == (5,)
     assert found.pixels.dtype == np.float32 and found.detected.all()

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gripper_scenes import IMAGE_SIZE, corrupt, perspective_camera, visible_scene
 
 from lerobot_emma.episode import Episode
 from lerobot_emma.gripper import GripperLocatorConfig, locate_gripper, locate_grippers
 from lerobot_emma.gripper.detector import Detections, OwlSamDetector
+from lerobot_emma.gripper.ecot_track import ecot_track
+from lerobot_emma.gripper.synthetic import IMAGE_SIZE, corrupt, perspective_camera, visible_scene
 
 
 def _episodes(count: int, seed: int, source: str = "scene-a", frames: bool = True):
@@ -41,7 +42,7 @@ class ReplayDetector:
 
 def test_none_gives_nan():
     episodes, _, _ = _episodes(1, 0)
-    track = locate_gripper(episodes[0])
+    track = locate_gripper(episodes[0], config=GripperLocatorConfig(method="none"))
     assert track.pixels.shape == (38, 2) and track.pixels.dtype == np.float32 and np.isnan(track.pixels).all()
     assert not track.detected.any() and track.fit is None and "method=none" in track.note
 
@@ -54,6 +55,18 @@ def test_detector_returns_raw_detections():
     np.testing.assert_array_equal(track.pixels, detections[0].astype(np.float32))
     np.testing.assert_array_equal(track.detected, np.isfinite(detections[0][:, 0]))
     assert track.fit is None and f"{track.detected.sum()}/38 frames" in track.note
+
+
+def test_ecot_method_is_ecots_track_in_pixels_of_the_frame_as_fractions():
+    """The default method: ECoT's track (`ecot_track`, tested on hand-worked tracks) of the detections in
+    pixels of the episode's 256-px frames, back as fractions; every frame known."""
+    episodes, truths, detections = _episodes(1, 2)
+    track = locate_gripper(episodes[0], detector=ReplayDetector(detections))
+    expected = ecot_track(episodes[0].states[:, :3], detections[0] * IMAGE_SIZE).pixels
+    np.testing.assert_array_equal(track.pixels * IMAGE_SIZE, expected)
+    assert np.isfinite(track.pixels).all() and track.fit is None and track.note.startswith("ecot track:")
+    # an affine map under perspective, outliers left out: near the truth, not on it
+    assert np.median(np.abs(track.pixels - truths[0]) * IMAGE_SIZE) < 6
 
 
 @pytest.mark.parametrize("use_detector", [False, True])
@@ -110,7 +123,7 @@ def test_failed_fit_leaves_nan_with_the_reason():
 
 def test_offline_without_weights_gives_nan_and_says_why():
     episodes, _, _ = _episodes(1, 7)
-    for method in ("detector", "projection"):
+    for method in ("detector", "ecot", "projection"):
         track = locate_gripper(episodes[0], config=GripperLocatorConfig(method=method))
         assert np.isnan(track.pixels).all() and not track.detected.any()
         assert track.note.startswith("no detector weights available: pixels left NaN (OSError")
@@ -128,14 +141,16 @@ def test_missing_camera_frames_give_nan_with_a_note():
 def test_tiny_owlv2_sam_through_locate(tiny_owl, tiny_sam):
     episodes, _, _ = _episodes(1, 9)
     episodes[0].images["image_0"] = np.random.default_rng(0).integers(0, 256, (38, 32, 32, 3), dtype=np.uint8)
-    detector = OwlSamDetector(*tiny_owl, *tiny_sam, score_threshold=0.0, batch_size=16)
-    track = locate_gripper(episodes[0], config=GripperLocatorConfig(method="detector"), detector=detector)
-    assert track.pixels.shape == (38, 2) and track.detected.all()
-    assert ((track.pixels >= 0) & (track.pixels <= 1)).all()
+    for rule, low in (("centroid", 0.0), ("ecot", -1 / 16)):  # ECoT's rule moves the pixel up-left
+        detector = OwlSamDetector(*tiny_owl, *tiny_sam, score_threshold=0.0, batch_size=16, pixel_rule=rule)
+        track = locate_gripper(episodes[0], config=GripperLocatorConfig(method="detector"), detector=detector)
+        assert track.pixels.shape == (38, 2) and track.detected.all()
+        assert ((track.pixels >= low) & (track.pixels <= 1)).all()
 
 
 def test_config_rejects_unknown_choices():
-    for field, value in (("method", "oracle"), ("projection", "homography"), ("fit_scope", "dataset")):
+    choices = (("method", "oracle"), ("pixel_rule", "mean"), ("projection", "homography"), ("fit_scope", "x"))
+    for field, value in choices:
         with pytest.raises(ValueError, match=field):
             GripperLocatorConfig(**{field: value})
     with pytest.raises(ValueError, match="detection arrays"):

@@ -1,4 +1,4 @@
-"""Projection fits against synthetic cameras with known projections (see `gripper_scenes`).
+"""Projection fits against synthetic cameras with known projections (see `lerobot_emma.gripper.synthetic`).
 
 Detections: 0.5 px noise, 30 % random-pixel outliers, 20 % missing. Pooled over a scene (3 episodes of 38
 frames, one camera), every frame comes back within 2 px, for DLT on pinhole cameras and for the affine map on
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gripper_scenes import affine_camera, corrupt, perspective_camera, project, visible_scene
 
 from lerobot_emma.gripper.projection import (
     RansacConfig,
@@ -19,6 +18,7 @@ from lerobot_emma.gripper.projection import (
     fit_projection,
     fit_scene_projection,
 )
+from lerobot_emma.gripper.synthetic import affine_camera, corrupt, perspective_camera, project, visible_scene
 
 CASES = [("dlt", perspective_camera), ("affine", affine_camera)]
 

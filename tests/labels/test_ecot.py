@@ -90,13 +90,20 @@ def test_gripper_track_is_ecots_five_pixel_list_with_the_last_pair_repeated():
     assert len(tracks) == 4
 
 
-def test_a_gripper_track_through_an_unknown_or_off_image_pixel_is_ecots_empty_value():
+def test_a_gripper_track_through_an_unknown_pixel_is_ecots_empty_value():
     centre = [0.5, 0.5]
     unknown = np.array([centre, centre, [np.nan, np.nan], *[centre] * 5])
     assert gripper_tracks(unknown)[:3] == ["", "", ""]  # frames 0-2 need frame 2's pixel
     assert gripper_tracks(unknown)[3] == str([128] * 10)
-    off_image = np.array([centre, [1.0, 0.5]])  # x = 1.0 is pixel 256, off the 256-px image
-    assert gripper_tracks(off_image) == ["", ""]
+
+
+def test_an_off_image_pixel_is_written_as_ecots_fit_writes_it():
+    # x = 1.0 is pixel 256, off the 256-px image; -0.02 * 256 = -5.12 truncates toward zero to -5
+    off_image = np.array([[0.5, 0.5], [1.0, -0.02]])
+    assert gripper_tracks(off_image) == [
+        "[128, 128, 256, -5, 256, -5, 256, -5, 256, -5]",
+        "[256, -5, 256, -5, 256, -5, 256, -5, 256, -5]",
+    ]
 
 
 def test_visible_objects_are_written_as_ecots_name_box_list():

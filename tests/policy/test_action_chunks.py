@@ -77,10 +77,11 @@ def test_action_l1_is_zero_for_perfect_predictions(chunked):
     targets, is_action = batch[LABELS][:, 1:], batch[ACTION_MASK][:, 1:]
     trained = targets != IGNORE_INDEX
     targets, is_action = targets[trained], is_action[trained]  # the N supervised tokens
-    stats = policy._split_stats(scores_of(targets, targets, is_action), targets, is_action)
+    in_prompt = torch.zeros_like(is_action)
+    stats = policy._split_stats(scores_of(targets, targets, is_action), targets, is_action, in_prompt)
     assert stats["action_l1"] == 0 and stats["action_accuracy"] == 1
     shifted = torch.where(is_action, (targets + 40).clamp(max=policy.action_tokenizer.last_id), targets)
-    stats = policy._split_stats(scores_of(shifted, targets, is_action), targets, is_action)
+    stats = policy._split_stats(scores_of(shifted, targets, is_action), targets, is_action, in_prompt)
     assert stats["action_l1"] > 0.1 and stats["action_accuracy"] < 1
 
 

@@ -252,6 +252,59 @@ def test_an_ecot_training_row_is_ecots_whole_string_tokenised(make_tiny, emma_da
     assert " GRIPPER POSITION:  ACTION: " in tok.decode(batch[INPUT_IDS][1])
 
 
+# `▁T AS K :`, the end of ECoT's prompt (`../shared/reference/ecot.md` §1.4); `Out :`, the end of Emma-X's
+ECOT_PROMPT_END, EMMA_PROMPT_END, SPACE_ID, EOS_ID = [323, 3289, 29968, 29901], [3744, 29901], 29871, 2
+
+
+def _rows(batch):
+    """Per row: ids, labels (up to the padding) and the prompt length."""
+    for b in range(len(batch[PROMPT_LENGTH])):
+        length = int(batch[ATTENTION_MASK][b].sum())
+        yield batch[INPUT_IDS][b, :length], batch[LABELS][b], int(batch[PROMPT_LENGTH][b]), length
+
+
+def test_ecots_labels_are_its_input_ids_prompt_included(make_tiny, emma_dataset):
+    """ECoT trains on the whole sequence, the 50-odd ids of its Vicuna prompt included (ecot.md §1.4:
+    `Labels = input_ids, unmasked`); `label_mask=answer` masks the prompt as the other formats do."""
+    _, pre, _ = make_tiny(cot_format="ecot")
+    _, answer_pre, _ = make_tiny(cot_format="ecot", label_mask="answer")
+    raw = raw_batch(emma_dataset, [0, 7])
+    for ids, labels, n, length in _rows(pre(raw)):
+        assert n > 50 and ids[n - 4 : n].tolist() == ECOT_PROMPT_END
+        assert labels[:length].tolist() == ids.tolist()  # BOS's label is never predicted (no logit before it)
+        assert (labels[length:] == IGNORE_INDEX).all()
+    for ids, labels, n, length in _rows(answer_pre(raw)):
+        assert (labels[:n] == IGNORE_INDEX).all() and labels[n:length].tolist() == ids[n:].tolist()
+
+
+def test_emma_x_masks_its_prompt_up_to_out_and_openvla_trains_its_actions_and_eos(make_tiny, emma_dataset):
+    """Emma-X's `mask_inst`: everything up to `Out:` masked, the answer from its first piece (`▁RE`) on
+    trained (emma_x.md §7). OpenVLA: only the 7 action ids and EOS, the lone space 29871 before them
+    masked (openvla.md). `label_mask` changes neither."""
+    raw = raw_batch(emma_dataset, [0, 7])
+    for label_mask in ("release", "answer"):
+        _, emma_pre, _ = make_tiny(label_mask=label_mask)
+        for ids, labels, n, length in _rows(emma_pre(raw)):
+            assert ids[n - 2 : n].tolist() == EMMA_PROMPT_END and (labels[:n] == IGNORE_INDEX).all()
+            assert labels[n:length].tolist() == ids[n:].tolist()
+        _, openvla_pre, _ = make_tiny(cot_format="openvla", label_mask=label_mask)
+        for ids, labels, n, length in _rows(openvla_pre(raw)):
+            trained = (labels != IGNORE_INDEX).nonzero().flatten().tolist()
+            assert trained == list(range(length - 8, length)) and length - 8 == n and ids[n - 1] == SPACE_ID
+            assert ids[-1] == EOS_ID
+
+
+def test_ecots_prompt_tokens_are_logged_apart_from_its_reasoning(make_tiny, emma_dataset):
+    raw = raw_batch(emma_dataset, [0, 7])
+    policy, pre, _ = make_tiny(cot_format="ecot")
+    _, stats = policy.forward(pre(raw))
+    answer_policy, answer_pre, _ = make_tiny(cot_format="ecot", label_mask="answer")
+    _, answer_stats = answer_policy.forward(answer_pre(raw))
+    assert "prompt_loss" in stats and "prompt_loss" not in answer_stats
+    assert stats["cot_loss"] == pytest.approx(answer_stats["cot_loss"], rel=1e-5)  # same model and answer
+    assert stats["n_target_tokens"] > answer_stats["n_target_tokens"] + 2 * 55
+
+
 def test_ecot_training_on_a_dataset_without_ecot_columns_says_what_to_rebuild(make_tiny, emma_dataset):
     _, pre, _ = make_tiny(cot_format="ecot")
     raw = raw_batch(emma_dataset, [0])

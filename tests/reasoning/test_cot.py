@@ -136,6 +136,25 @@ def test_an_unknown_gripper_track_is_ecots_empty_value(tok):
     assert parsed.complete and parsed.gripper_positions == []
 
 
+@pytest.mark.parametrize("value", ["email a@b.c", "email a@b.c @ noon"])
+def test_an_at_sign_in_a_value_is_kept_where_ecots_loader_splits_on_it(tok, value):
+    """ECoT joins tags as `TASK@value@PLAN@...` and splits on `@` (`ecot.md` §1.3): one `@` in a value
+    raises in its loader, two shift the pairs (`email a@b.c @ noon` becomes `TASK: email a b.c   noon`).
+    We never join on `@`: the value reaches the target and comes back from the parser intact."""
+    fields = CotFields(**{**ONE_STEP.__dict__, "task": value, "move_reason": value})
+    text = target_text(tok, fields, "ecot")
+    assert text.startswith(f"{value} PLAN: ") and f"MOVE REASONING: {value} MOVE: " in text
+    parsed = parse_generated(build_target(tok, fields, "ecot").ids, tok, AT, "ecot")
+    assert parsed.complete and parsed.task == value and parsed.move_reason == value
+
+
+def test_an_off_image_gripper_track_is_written_and_parsed_as_ecots_fit_writes_it(tok):
+    fields = CotFields(**{**ONE_STEP.__dict__, "gripper_positions": [(-3, 40), (256, 300)]})
+    assert "GRIPPER POSITION: [-3, 40, 256, 300] ACTION: " in target_text(tok, fields, "ecot")
+    parsed = parse_generated(build_target(tok, fields, "ecot").ids, tok, AT, "ecot")
+    assert parsed.complete and parsed.gripper_positions == [(-3, 40), (256, 300)]
+
+
 def test_openvla_target_is_seven_ids_and_eos(tok):
     target = build_target(tok, ONE_STEP, "openvla")
     assert target.ids == [*bins_to_ids(ONE_STEP.actions[0], AT), 2]

@@ -20,17 +20,22 @@ def synthetic_view(length: int = 8) -> EpisodeView:
     """A grey episode with two segments and a gripper moving along a known diagonal."""
     t = np.arange(length)
     segments = (t >= 4).astype(int)
+    lookahead = np.where(segments == 0, 4, length)  # the last segment's target is past the end
+    gripper_px = np.column_stack([0.2 + t * 0.05, 0.3 + t * 0.05]).astype(np.float32)
     return EpisodeView(
         task="put the carrot on the plate",
         frames=np.full((length, 64, 64, 3), 90, dtype=np.uint8),
         states=np.column_stack([t * 0.01, t * 0.0, 0.1 - t * 0.005, np.zeros((length, 3)), 1 - segments]),
         actions=np.column_stack([np.full((length, 3), 0.01), np.zeros((length, 3)), 1 - segments]),
         segment_ids=segments,
-        lookahead=np.where(segments == 0, 4, length - 1),
+        lookahead=lookahead,
         motion_plans=["move forward 10 steps; ..."] * length,
         subtasks=["reach the carrot"] * 4 + ["grasp the carrot"] * (length - 4),
         reasons=["the gripper is open and moving toward the carrot"] * length,
-        gripper_px=np.column_stack([0.2 + t * 0.05, 0.3 + t * 0.05]).astype(np.float32),
+        gripper_px=gripper_px,
+        lookahead_px=np.where(
+            (lookahead < length)[:, None], gripper_px[np.minimum(lookahead, length - 1)], 0.9
+        ),
     )
 
 
@@ -44,9 +49,19 @@ def test_current_gripper_dot_is_drawn_at_the_known_pixel_in_the_segment_colour()
         assert tuple(frame[far[1], far[0]]) == (90, 90, 90)
 
 
+def test_the_look_ahead_ring_is_drawn_at_the_look_ahead_column_even_past_the_last_frame():
+    view = synthetic_view()
+    assert view.lookahead[6] == len(view)  # the target frame is not in the episode; its pixel is
+    frame = np.asarray(render_frame(view, 6, SIZE))
+    x, y = (view.lookahead_px[6] * SIZE).round().astype(int)
+    ring = frame[y - 1 : y + 2, x + 2 : x + 6]  # the ring's right edge (radius 5), past the arrow
+    assert (ring == 255).all(axis=-1).any()
+
+
 def test_unknown_gripper_pixels_draw_no_marker_but_say_so():
     view = synthetic_view()
-    blank = EpisodeView(**{**view.__dict__, "gripper_px": np.full_like(view.gripper_px, np.nan)})
+    unknown = np.full_like(view.gripper_px, np.nan)
+    blank = EpisodeView(**{**view.__dict__, "gripper_px": unknown, "lookahead_px": unknown})
     frame = np.asarray(render_frame(blank, 2, SIZE))
     assert (frame[40:SIZE, :] == 90).all()  # the image below the segment chip is untouched
     assert frame.shape[0] > SIZE  # the caption band

@@ -1,4 +1,5 @@
-"""Synthetic cameras with known projections looking at a WidowX workspace, and corrupted detections.
+"""Synthetic cameras with known projections looking at a WidowX workspace, and corrupted detections: the
+ground truth that the gripper tracks are tested and benchmarked against (Bridge has no calibration).
 
 A Bridge camera stands across the table from the robot (the robot base at the origin, reaching along +x),
 0.7-0.9 m from the workspace, 25-60 degrees above it, with a 256 x 256 image and a 180-230 px focal
@@ -74,11 +75,20 @@ def visible_scene(
     """
     rng = np.random.default_rng(seed)
     xyzs = [t.states[:, :3].astype(np.float64) for t in synthetic_trajectories(episodes, length, seed)]
+    matrix, truths = visible_camera(rng, camera, xyzs)
+    return matrix, xyzs, truths
+
+
+def visible_camera(
+    rng: np.random.Generator, camera: Callable[[np.random.Generator], np.ndarray], xyzs: list[np.ndarray]
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A camera drawn until every point of `xyzs` images at least `_MARGIN` px inside the frame, and the
+    true pixels of each."""
     while True:
         matrix = camera(rng)
         truths = [project(matrix, xyz) for xyz in xyzs]
         if all(((p > _MARGIN) & (p < IMAGE_SIZE - _MARGIN)).all() for p in truths):
-            return matrix, xyzs, truths
+            return matrix, truths
 
 
 def corrupt(
