@@ -21,7 +21,20 @@ def _underscored(arg: str) -> str:
 def parse_config[T](config_class: type[T], args: Sequence[str] | None, prog: str) -> T:
     """Parse `args` (default: the command line) into `config_class`; `--config_path=<yaml>` loads a file."""
     args = sys.argv[1:] if args is None else args
-    return draccus.parse(config_class, args=[_underscored(a) for a in args], prog=prog)
+    try:
+        return draccus.parse(config_class, args=[_underscored(a) for a in args], prog=prog)
+    except draccus.utils.ParsingError as error:
+        cause = _innermost(error)
+        if isinstance(cause, ValueError):  # a config's own check: its message, not draccus's traceback
+            raise SystemExit(f"{prog}: {cause}") from None
+        raise
+
+
+def _innermost(error: BaseException) -> BaseException:
+    """The error under draccus's nested `ParsingError`s (one per config level)."""
+    while isinstance(error, draccus.utils.ParsingError) and error.__cause__ is not None:
+        error = error.__cause__
+    return error
 
 
 def setup_console() -> None:

@@ -6,17 +6,56 @@ module by naming convention.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import logging
+from dataclasses import dataclass, field, fields
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_emma.model.configuration import TINY_PATCH_SIZES
+from lerobot_emma.model.eval_images import EVAL_IMAGE_TRANSFORMS
 from lerobot_emma.paths import shared_dir
 from lerobot_emma.reasoning.cot import LABEL_MASKS, Ablations
 from lerobot_emma.reasoning.gripper_conventions import GRIPPER_TRANSFORMS
 
 COT_FORMATS = ("emma_x", "ecot", "openvla")
+ACTION_STATISTICS = ("dataset", "checkpoint")
+# `--policy.preset`: how each released checkpoint's authors run it (docs/simulation.md, "Evaluate a released
+# checkpoint"). A preset sets these fields where they are left at their defaults; a flag given beside it wins.
+RELEASE_PRESETS: dict[str, dict[str, object]] = {
+    # declare-lab/Emma-X: its robot loop (`experiments/robot/bridge/run_bridgev2_eval.py`): the Emma-X prompt
+    # with the CURRENT GRIPPER pixel, every POLICIES action executed before it looks again, bridge_orig.
+    "emma_x_release": {
+        "cot_format": "emma_x",
+        "execute_action_chunk": True,
+        "max_new_tokens": 512,
+        "action_statistics": "checkpoint",
+        "unnorm_key": "bridge_orig",
+        "image_transform": "emma_x_robot",
+        "gripper_source": "dataset",
+    },
+    # openvla/openvla-7b on the Bridge twins, as SimplerEnv's OpenVLA policy runs it: one action per image.
+    "openvla_release": {
+        "cot_format": "openvla",
+        "max_new_tokens": 7,
+        "action_statistics": "checkpoint",
+        "unnorm_key": "bridge_orig",
+        "image_transform": "openvla_simpler",
+        "gripper_source": "none",
+    },
+    # openvla/openvla-7b-finetuned-libero-*, as OpenVLA's LIBERO script runs them (their one norm_stats
+    # entry, `<suite>_no_noops`; LeRobot's LIBERO agentview camera; the gripper turned to robosuite's sign).
+    "openvla_libero_release": {
+        "cot_format": "openvla",
+        "camera_key": "observation.images.image",
+        "max_new_tokens": 7,
+        "action_statistics": "checkpoint",
+        "unnorm_key": "",
+        "image_transform": "openvla_libero",
+        "gripper_source": "none",
+        "gripper_transform": "bridge_to_libero",
+    },
+}
 GRIPPER_SOURCES = ("dataset", "none")
 REASONING_REFRESHES = ("every_step", "every_n_steps", "until_segment_end", "background")
 BACKGROUND_FIRST_STEPS = ("generate", "act")
@@ -24,6 +63,7 @@ REUSE_SCOPES = ("high_level", "all_reasoning")
 LORA_TARGETS = ("llm", "all_linear")
 TINY_BACKBONE = "tiny"
 LABEL_PREFIXES = ("observation.emma.", "observation.ecot.")  # the datasets' label columns
+logger = logging.getLogger(__name__)
 
 
 @PreTrainedConfig.register_subclass("emma")
@@ -65,6 +105,23 @@ class EmmaConfig(PreTrainedConfig):
     gripper_source: str = "dataset"
     # Upper bound on generated tokens per reasoning step (reasoning + action tokens).
     max_new_tokens: int = 512
+    # Run a released checkpoint as its authors do: `emma_x_release`, `openvla_release` (the Bridge sim) or
+    # `openvla_libero_release`; empty = none. It sets the fields of `RELEASE_PRESETS` left at their
+    # defaults (prompt format, chunk execution, token budget, action statistics, image path, gripper).
+    preset: str = ""
+    # Which statistics turn the predicted actions back into robot units: `dataset` = the dataset's q01/q99
+    # (LeRobot's unnormaliser; `lerobot-train --policy.path` swaps in its own dataset's); `checkpoint` = the
+    # backbone checkpoint's own `norm_stats[unnorm_key]`, bit for bit as OpenVLA's `predict_action`, for a
+    # released checkpoint run without fine-tuning (the processor is built with them; exported by
+    # `emma-export-base`).
+    action_statistics: str = "dataset"
+    # `checkpoint` statistics: the `norm_stats` entry (`bridge_orig` on Bridge); empty = the checkpoint's
+    # only one. An absent or ambiguous key is an error naming the choices.
+    unnorm_key: str = ""
+    # How the camera frame is resized before OpenVLA's processor (`model.eval_images`): `none` (the
+    # processor's own resize only, as training), or a released checkpoint's evaluation path:
+    # `openvla_simpler`, `openvla_robot`, `emma_x_robot`, `openvla_libero`.
+    image_transform: str = "none"
     # When the reasoning is regenerated (latency is Emma-X's named limitation: a full chain of thought per
     # control step is ~120 tokens against OpenVLA's 7):
     # - `every_step`: one full generation per control step.
@@ -176,6 +233,15 @@ class EmmaConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self._apply_preset()
+        if self.action_statistics not in ACTION_STATISTICS:
+            raise ValueError(
+                f"action_statistics must be one of {ACTION_STATISTICS}, got {self.action_statistics!r}"
+            )
+        if self.image_transform not in EVAL_IMAGE_TRANSFORMS:
+            raise ValueError(
+                f"image_transform must be one of {EVAL_IMAGE_TRANSFORMS}, got {self.image_transform!r}"
+            )
         if self.cot_format not in COT_FORMATS:
             raise ValueError(f"cot_format must be one of {COT_FORMATS}, got {self.cot_format!r}")
         if self.label_mask not in LABEL_MASKS:
@@ -244,6 +310,21 @@ class EmmaConfig(PreTrainedConfig):
                 f"scheduler_decay_steps, got {self.scheduler_decay_steps} and {self.scheduler_warmup_steps}"
             )
         self._validate_lora()
+
+    def _apply_preset(self) -> None:
+        """Set the preset's fields that are still at their defaults; say which flags override it."""
+        if not self.preset:
+            return
+        if self.preset not in RELEASE_PRESETS:
+            raise ValueError(f"preset must be one of {sorted(RELEASE_PRESETS)} or empty, got {self.preset!r}")
+        logger.info("emma: preset %s (%s)", self.preset, RELEASE_PRESETS[self.preset])
+        defaults = {f.name: f.default for f in fields(self)}
+        for name, value in RELEASE_PRESETS[self.preset].items():
+            current = getattr(self, name)
+            if current == defaults[name]:
+                setattr(self, name, value)
+            elif current != value:
+                logger.warning("--policy.%s=%r overrides preset %s's %r", name, current, self.preset, value)
 
     def _validate_lora(self) -> None:
         if self.lora_rank < 0:

@@ -10,6 +10,10 @@ file), and the pre/post-processors.
         --dataset.repo_id=<you>/bridge_emma --dataset.root=outputs/datasets/bridge_emma
     lerobot-train --policy.path=outputs/bases/openvla-7b --peft.r=32 --dataset.repo_id=<you>/bridge_emma ...
 
+For a zero-shot evaluation of a released checkpoint, `--policy.preset=emma_x_release|openvla_release|
+openvla_libero_release` runs it as its authors do, its actions un-normalised with its own `norm_stats`
+(`--policy.action_statistics=checkpoint --policy.unnorm_key=...`); `scripts/eval_released.py` wraps it.
+
 With `--dataset.*` the config gets the dataset's features and the processors its statistics. Without,
 they carry none, and `lerobot-train --policy.path` fills in the features and the (un)normaliser's
 statistics from its own dataset; the Emma steps need none (they carry the raw gripper around the
@@ -118,7 +122,14 @@ def export_base(cfg: ExportConfig) -> Path:
 
 
 def next_step(output: Path, cfg: ExportConfig) -> str:
-    """The `lerobot-train` command that fine-tunes the export with adapters."""
+    """What to run next: `lerobot-eval` for a checkpoint kept in its own action statistics (a preset's
+    zero-shot run; `lerobot-train` would replace them with its dataset's), else the `lerobot-train`
+    command that fine-tunes the export with adapters."""
+    if cfg.policy.action_statistics == "checkpoint":
+        return (
+            f"evaluate it as released: lerobot-eval --policy.path={output} --env.type=simpler_bridge ... "
+            "(to fine-tune, export without the preset / checkpoint statistics)"
+        )
     dataset = cfg.dataset
     flags = [f"--policy.path={output}", "--peft.r=32"]
     flags.append(f"--dataset.repo_id={dataset.resolved_repo_id if dataset.given else '<dataset>'}")
@@ -136,7 +147,7 @@ def main(args: list[str] | None = None) -> int:
         raise SystemExit(f"emma-export-base: {error}") from None
     size = (output / "model.safetensors").stat().st_size
     print(f"{cfg.backbone} -> {output} (model.safetensors {size / 1e6:.1f} MB, config.json, processors)")
-    print(f"fine-tune it with adapters:\n  {next_step(output, cfg)}")
+    print(f"next:\n  {next_step(output, cfg)}")
     return 0
 
 

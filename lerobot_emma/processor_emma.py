@@ -2,7 +2,8 @@
 
 Preprocessor: rename -> add batch dim -> `emma_stash_gripper` -> normalise -> `emma_clamp_action` ->
 `emma_pack_inputs` -> device.
-Postprocessor: `emma_stash_gripper` -> unnormalise -> `emma_gripper_passthrough` -> cpu.
+Postprocessor: `emma_stash_gripper` -> unnormalise -> `emma_gripper_passthrough` -> cpu; with
+`action_statistics=checkpoint` (a released checkpoint run as released): `emma_unnormalize_norm_stats` -> cpu.
 
 The standard steps keep their registry names (`rename_observations_processor`, `normalizer_processor`,
 `unnormalizer_processor`, `device_processor`) because `lerobot-train` / `lerobot-eval` override them by
@@ -17,10 +18,12 @@ they stay right when `lerobot-train --policy.path` overrides only the (un)normal
 from __future__ import annotations
 
 import functools
+import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import PolicyAction
@@ -37,7 +40,8 @@ from lerobot.processor import (
 from lerobot_emma import schema
 from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.configuration import OpenVLAConfig, tiny_config
-from lerobot_emma.model.image_processing import preprocess_images
+from lerobot_emma.model.eval_images import eval_image
+from lerobot_emma.model.image_processing import preprocess_images, to_uint8_hwc
 from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.model.tokenization import load_llama2_tokenizer
@@ -52,6 +56,7 @@ from lerobot_emma.reasoning.cot import (
     parse_policy_bins,
     prompt_in_loss,
 )
+from lerobot_emma.reasoning.normalization import BoundsQ99
 from lerobot_emma.reasoning.prompts import (
     ecot_prompt,
     emma_x_prompt_ids,
@@ -86,6 +91,8 @@ def cached_tokenizer(path: str) -> Any:
     """One tokenizer per path per process: the step is rebuilt on every processor load."""
     return load_llama2_tokenizer(path)
 
+
+logger = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------------------- gripper steps
 
@@ -155,6 +162,58 @@ class EmmaClampActionStep(_RestoreGripperStep):
 @dataclass
 class EmmaGripperPassthroughStep(_RestoreGripperStep):
     """After the unnormaliser: the predicted gripper back as the model wrote it."""
+
+
+@ProcessorStepRegistry.register(name="emma_unnormalize_norm_stats")
+@dataclass
+class EmmaNormStatsUnnormalizeStep(_ActionStep):
+    """Instead of the dataset unnormaliser (`--policy.action_statistics=checkpoint`): a released
+    checkpoint's own `norm_stats[unnorm_key]`, bit for bit as OpenVLA's `predict_action` (`openvla.md`
+    §8): `where(mask, 0.5 * (a + 1) * (q99 - q01) + q01, a)` in float64 on the exact bin centres, then
+    float32. The policy hands over float32 bin centres; each is read back as the float64 centre it rounds.
+    Dims outside the mask (the gripper) pass as the policy wrote them."""
+
+    unnorm_key: str = ""
+    q01: list[float] = field(default_factory=list)
+    q99: list[float] = field(default_factory=list)
+    mask: list[bool] = field(default_factory=list)
+    n_action_bins: int = 256
+
+    @classmethod
+    def from_norm_stats(
+        cls, norm_stats: dict[str, Any] | None, unnorm_key: str, n_action_bins: int
+    ) -> EmmaNormStatsUnnormalizeStep:
+        """The step for `norm_stats[unnorm_key]["action"]` (empty key: the only entry)."""
+        if not norm_stats:
+            raise ValueError(
+                "--policy.action_statistics=checkpoint: the backbone checkpoint has no norm_stats in its "
+                "config.json (use the dataset's statistics: --policy.action_statistics=dataset)"
+            )
+        key = unnorm_key or None
+        bounds = BoundsQ99.from_norm_stats(norm_stats, key)
+        key = key or next(iter(norm_stats))
+        return cls(key, bounds.q01.tolist(), bounds.q99.tolist(), bounds.mask.tolist(), n_action_bins)
+
+    def __post_init__(self) -> None:
+        logger.info("emma: actions un-normalised with the checkpoint's norm_stats[%r]", self.unnorm_key)
+
+    def get_config(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        action = transition.get(TransitionKey.ACTION)
+        if action is None:
+            return transition
+        action = torch.as_tensor(action)
+        mask = np.asarray(self.mask, dtype=bool)
+        bounds = BoundsQ99(np.asarray(self.q01), np.asarray(self.q99), mask, np.zeros_like(mask))
+        values = action.detach().cpu().double().numpy()
+        values[..., mask] = ActionTokenizer(n_bins=self.n_action_bins).exact_centres(values[..., mask])
+        transition = transition.copy()
+        transition[TransitionKey.ACTION] = torch.from_numpy(bounds.unnormalize(values)).to(
+            action.device, torch.float32
+        )
+        return transition
 
 
 # ----------------------------------------------------------------------------------------- pack step
@@ -242,6 +301,7 @@ class EmmaPackInputsStep(ProcessorStep):
     vision_backbone_id: str = "dinosiglip-vit-so-224px"
     image_resize_strategy: str = "resize-naive"
     n_action_bins: int = 256
+    image_transform: str = "none"
 
     def get_config(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
@@ -329,11 +389,19 @@ class EmmaPackInputsStep(ProcessorStep):
             sequences.append((prompt, ids, positions))
         observation.update(self._pad(sequences))
         observation[PIXEL_VALUES] = preprocess_images(
-            images.float().cpu(), self.vision_backbone_id, self.image_resize_strategy
+            self._camera_images(images), self.vision_backbone_id, self.image_resize_strategy
         )
         transition = transition.copy()
         transition[TransitionKey.OBSERVATION] = observation
         return transition
+
+    def _camera_images(self, images: torch.Tensor) -> torch.Tensor | list[np.ndarray]:
+        """The batch as the processor gets it: through a released checkpoint's evaluation path first
+        (`image_transform`), else as it is."""
+        images = images.float().cpu()
+        if self.image_transform == "none":
+            return images
+        return [eval_image(to_uint8_hwc(image), self.image_transform) for image in images]
 
     def _rows(self, observation: dict[str, Any], data: dict[str, Any], batch: int) -> list[dict[str, Any]]:
         """Per-row task, current and look-ahead gripper pixels and the text targets."""
@@ -415,6 +483,7 @@ def make_emma_pre_post_processors(
         vision_backbone_id=backbone.vision_backbone_id,
         image_resize_strategy=backbone.image_resize_strategy,
         n_action_bins=config.n_action_bins,
+        image_transform=config.image_transform,
     )
     input_steps = [
         steps.rename_observations,
@@ -425,5 +494,13 @@ def make_emma_pre_post_processors(
         pack,
         steps.to_device,
     ]
-    output_steps = [EmmaStashGripperStep(), steps.unnormalize, EmmaGripperPassthroughStep(), steps.to_cpu]
+    if config.action_statistics == "checkpoint":
+        unnormalize = [
+            EmmaNormStatsUnnormalizeStep.from_norm_stats(
+                backbone.norm_stats, config.unnorm_key, config.n_action_bins
+            )
+        ]
+    else:
+        unnormalize = [EmmaStashGripperStep(), steps.unnormalize, EmmaGripperPassthroughStep()]
+    output_steps = [*unnormalize, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

@@ -56,3 +56,19 @@ def run_module(module: str, args: list[str], shared_dir: Path, cwd: Path) -> str
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-3000:]
     return log
+
+
+def write_released_checkpoint(folder: Path, tokenizer: Path, norm_stats: dict) -> Path:
+    """A tiny random OpenVLA saved as the Hub checkpoints are: `config.json` with `norm_stats`, the
+    weights, `tokenizer.model`."""
+    import shutil
+
+    from lerobot_emma.model import OpenVLAModel
+    from lerobot_emma.model import tiny_config as tiny_backbone_config
+
+    torch.manual_seed(11)
+    model = OpenVLAModel.from_config(tiny_backbone_config())
+    model.config.norm_stats = norm_stats
+    model.save_pretrained(folder)
+    shutil.copy(tokenizer, folder / "tokenizer.model")
+    return folder

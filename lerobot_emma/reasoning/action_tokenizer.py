@@ -67,6 +67,17 @@ class ActionTokenizer:
         bins = np.digitize(np.clip(values, self.low, self.high), self.bins)  # (...,) in [1, n_bins]
         return like((self.vocab_size - bins).astype(np.int64), device, "int64")  # type: ignore[return-value]
 
+    def exact_centres(self, values: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
+        """Bin centres handed over in float32 -> the float64 centres they round (`decode`'s numpy output),
+        so arithmetic on them matches the reference's; a value that is no centre is an error."""
+        step = (self.high - self.low) / (self.n_bins - 1)
+        index = np.clip(np.rint((values - self.bin_centers[0]) / step), 0, self.n_bins - 2).astype(np.int64)
+        centres = self.bin_centers[index]
+        off = np.abs(centres - values) > tolerance
+        if off.any():
+            raise ValueError(f"values {values[off][:4].tolist()} are not bin centres of the action tokenizer")
+        return centres
+
     def decode(self, ids: ArrayT, strict: bool = True) -> ArrayT:
         """Action ids -> bin centres (numpy float64, or a float32 tensor).
 

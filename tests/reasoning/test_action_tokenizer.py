@@ -76,3 +76,13 @@ def test_bad_input_is_refused():
 def test_small_vocabularies_use_their_own_last_ids():
     small = ActionTokenizer(vocab_size=512)
     assert small.encode(np.array([-1.0, 1.0])).tolist() == [511, 256]
+
+
+def test_float32_centres_read_back_as_the_float64_centres_they_round():
+    tokenizer = ActionTokenizer()
+    centres = tokenizer.decode(np.arange(31744, 32000))  # float64, as the reference's
+    assert np.array_equal(tokenizer.exact_centres(centres.astype(np.float32).astype(np.float64)), centres)
+    # by hand: bin 0's centre is -1 + 1/255
+    assert tokenizer.exact_centres(np.array([np.float32(-1 + 1 / 255)]))[0] == -1 + 1 / 255
+    with pytest.raises(ValueError, match="not bin centres"):
+        tokenizer.exact_centres(np.array([1 / 255]))  # halfway between the centres 0 and 2/255
