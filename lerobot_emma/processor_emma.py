@@ -195,6 +195,9 @@ class EmmaNormStatsUnnormalizeStep(_ActionStep):
         return cls(key, bounds.q01.tolist(), bounds.q99.tolist(), bounds.mask.tolist(), n_action_bins)
 
     def __post_init__(self) -> None:
+        mask = np.asarray(self.mask, dtype=bool)
+        self._bounds = BoundsQ99(np.asarray(self.q01), np.asarray(self.q99), mask, np.zeros_like(mask))
+        self._action_tokenizer = ActionTokenizer(n_bins=self.n_action_bins)
         logger.info("emma: actions un-normalised with the checkpoint's norm_stats[%r]", self.unnorm_key)
 
     def get_config(self) -> dict[str, Any]:
@@ -205,12 +208,11 @@ class EmmaNormStatsUnnormalizeStep(_ActionStep):
         if action is None:
             return transition
         action = torch.as_tensor(action)
-        mask = np.asarray(self.mask, dtype=bool)
-        bounds = BoundsQ99(np.asarray(self.q01), np.asarray(self.q99), mask, np.zeros_like(mask))
+        mask = self._bounds.mask
         values = action.detach().cpu().double().numpy()
-        values[..., mask] = ActionTokenizer(n_bins=self.n_action_bins).exact_centres(values[..., mask])
+        values[..., mask] = self._action_tokenizer.exact_centres(values[..., mask])
         transition = transition.copy()
-        transition[TransitionKey.ACTION] = torch.from_numpy(bounds.unnormalize(values)).to(
+        transition[TransitionKey.ACTION] = torch.from_numpy(self._bounds.unnormalize(values)).to(
             action.device, torch.float32
         )
         return transition

@@ -30,6 +30,7 @@ from lerobot_emma.annotate.release.index import ReleaseIndex, ensure_index
 
 OUT = Path(__file__).resolve().parent.parent / "outputs" / "bench_import"
 BRIDGE_TRAJECTORIES = 60_064  # all of BridgeV2 (the labelling benchmark's count)
+RELEASE_SAMPLES, RELEASE_TRAJECTORIES = 1_429_426, 43_566  # aug_multiple_policy (emma_x.md §6)
 SEGMENT = 8  # frames per synthetic segment
 USER = (
     "What action should the robot take to achieve the instruction\nINSTRUCTION: \n"
@@ -121,8 +122,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--samples", type=int, default=1_429_426, help="the release's per-frame samples")
-    parser.add_argument("--trajectories", type=int, default=43_566, help="the release's trajectories")
+    parser.add_argument(
+        "--samples", type=int, default=RELEASE_SAMPLES, help="the release's per-frame samples"
+    )
+    parser.add_argument(
+        "--trajectories", type=int, default=RELEASE_TRAJECTORIES, help="the release's trajectories"
+    )
     parser.add_argument("--shards", type=int, default=4, help="shard tasks looking trajectories up")
     parser.add_argument(
         "--no-record", action="store_true", help="print only, do not rewrite docs/benchmarks.md"
@@ -191,8 +196,8 @@ def main() -> None:
             f"{args.trajectories / 15 / 60 / 24:.1f} days at a 15-a-minute API quota (rates assumed, not "
             "measured), plus retries, and its text is not what the released checkpoints learned. The "
             "builder's reading, decoding and writing cost the same either way. Of BridgeV2's "
-            f"{BRIDGE_TRAJECTORIES:,} trajectories the release annotates {43_566:,}; the others are "
-            "annotated by `--annotator.*` (or skipped with `--skip_unreleased=true`).",
+            f"{BRIDGE_TRAJECTORIES:,} trajectories the release annotates {RELEASE_TRAJECTORIES:,}; the "
+            "others are annotated by `--annotator.*` (or skipped with `--skip_unreleased=true`).",
         ]
     )
     publish(section, "bench_import", record=not args.no_record)

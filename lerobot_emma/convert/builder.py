@@ -438,10 +438,12 @@ def tallies(converted: list[dict]) -> dict[str, Counter]:
         "annotation_notes": Counter(item["annotation"] for item in converted if "annotation" in item),
         "objects_notes": Counter(item["objects"] for item in converted if "objects" in item),
         "ecot_unknown_frames": sum((Counter(item.get("ecot_unknown", {})) for item in converted), Counter()),
-        "release_counts": sum(
-            (Counter(item["release"]) for item in converted if "release" in item), Counter()
-        ),
     }
+
+
+def release_frames(converted: list[dict]) -> Counter:
+    """The release's per-frame counts (`ReleasedEpisode.counts`) summed over converted episodes."""
+    return sum((Counter(item["release"]) for item in converted if "release" in item), Counter())
 
 
 def _seen_keys(manifests: list[dict]) -> list[str]:
@@ -545,7 +547,7 @@ def build(cfg: BuildConfig, source: EpisodeSource | None = None) -> BuildSummary
     section = (
         None
         if release is None
-        else release_report(release, converted_items, seen, counts.pop("release_counts"))
+        else release_report(release, converted_items, seen, release_frames(converted_items))
     )
     statistics = cfg.annotations.statistics() if cfg.annotations.source != "none" else None
     converted = assemble(
@@ -602,9 +604,7 @@ def merge(
     skipped = [item for report in reports for item in report["skipped_episodes"]]
     settings = {**reports[0]["settings"], "merged_from": [str(path) for path in inputs]}
     counts = {
-        name: sum((Counter(report.get(name, {})) for report in reports), Counter())
-        for name in tallies([])
-        if name != "release_counts"
+        name: sum((Counter(report.get(name, {})) for report in reports), Counter()) for name in tallies([])
     }
     seen = sorted({key for path in inputs if (path / SEEN_KEYS).exists() for key in read_seen_keys(path)})
     section = None if release is None else _merged_release(reports, release, seen)

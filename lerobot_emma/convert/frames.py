@@ -99,9 +99,9 @@ def episode_frames(
                 schema.REASON: reasons[t],
                 schema.GRIPPER_PX: gripper_px[t].astype(np.float32),
                 # a release's last segment looks at its last frame, which it has no sample for (not here)
-                schema.LOOKAHEAD_GRIPPER_PX: (gripper_px[target] if target < length else NAN_PX).astype(
-                    np.float32
-                ),
+                schema.LOOKAHEAD_GRIPPER_PX: gripper_px[target].astype(np.float32)
+                if target < length
+                else NAN_PX,
                 **dict.fromkeys(schema.RELEASE_COLUMNS, ""),
                 schema.SOURCE_FILE: episode.source,
                 schema.SOURCE_EPISODE_ID: np.array([episode.episode_id], dtype=np.int64),
