@@ -15,14 +15,14 @@ PYTHON312 := $(shell for p in python3.12 $$(pyenv root 2>/dev/null)/versions/3.1
 	$$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo "$$p"; break; }; done)
 
-.PHONY: install install-test-extras sim-setup record-expert sim-study demo test lint format bench bench-sim bench-train clean
+.PHONY: install install-test-extras sim-setup record-expert sim-study demo test test-long lint format bench bench-sim bench-train clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install it (e.g. 'pyenv install 3.12') or put python3.12 on PATH"; exit 1; }
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[dev]"
-	$(PY) scripts/system_packages.py torchcodec
+	$(PY) -m lerobot_emma.setup.system_packages torchcodec
 	@touch $@
 
 install: $(VENV)/.installed
@@ -34,7 +34,7 @@ install-test-extras: install
 
 # ManiSkill3 (SimplerEnv-Bridge tasks) + a software Vulkan + LIBERO; idempotent, never prompts.
 sim-setup: install
-	$(PY) scripts/sim_setup.py --asset-dir=$(MS_ASSET_DIR)
+	$(VENV)/bin/emma-sim-setup --sim-dir=.sim --asset-dir=$(MS_ASSET_DIR)
 
 # 20 scripted-expert demos per Bridge task, through the converter's stages, into our dataset format.
 record-expert: install
@@ -42,9 +42,9 @@ record-expert: install
 		--dataset.overwrite=true
 
 # The closed-loop study: expert demos -> lerobot-train (emma_x, openvla) -> lerobot-eval; docs/benchmarks.md.
-# SIM_STUDY_FLAGS adds flags, e.g. SIM_STUDY_FLAGS=--ablations (see scripts/sim_study.py --help).
+# SIM_STUDY_FLAGS adds flags, e.g. SIM_STUDY_FLAGS=--ablations (see emma-sim-study --help).
 sim-study: install
-	$(PY) scripts/sim_study.py --record $(SIM_STUDY_FLAGS)
+	$(VENV)/bin/emma-sim-study --record $(SIM_STUDY_FLAGS)
 
 demo: install
 	$(VENV)/bin/emma-build-dataset --data_dir=$(EMMA_SHARED)/data/bridge_rlds_sample/1.0.0 \
@@ -63,8 +63,14 @@ format: install
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
+# The suite on TEST_WORKERS processes (pytest-xdist), one torch thread each so that they do not fight over
+# the cores; `long` end-to-end tests (the installed wheel's sim setup and study) are `make test-long`'s.
+TEST_WORKERS ?= 2
 test: lint
-	$(VENV)/bin/pytest -q
+	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not long"
+
+test-long: install
+	$(VENV)/bin/pytest -q -m long
 
 bench: install
 	$(PY) scripts/bench_labels.py

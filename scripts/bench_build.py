@@ -32,7 +32,7 @@ from lerobot_emma.bridge.tfrecord import Example, frame_record
 from lerobot_emma.convert import BuildConfig, build
 from lerobot_emma.convert.frames import camera_frames, episode_frames
 from lerobot_emma.labels import label_trajectory
-from lerobot_emma.paths import bridge_rlds_sample_dir
+from lerobot_emma.utils.paths import bridge_rlds_sample_dir
 
 GOAL = 0.25
 CAMERAS = ("image_0", "image_1", "image_2", "image_3")

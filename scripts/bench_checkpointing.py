@@ -24,8 +24,8 @@ def measure(dataset, cot_format: str, checkpointing: bool, batches: list) -> tup
     import torch
     from lerobot.policies.factory import make_policy
 
-    from lerobot_emma.configuration_emma import EmmaConfig
-    from lerobot_emma.processor_emma import make_emma_pre_post_processors
+    from lerobot_emma.policy.configuration_emma import EmmaConfig
+    from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 
     torch.manual_seed(0)
     config = EmmaConfig(

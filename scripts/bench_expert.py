@@ -24,7 +24,7 @@ from benchlib import machine, publish
 from lerobot_emma.envs import TASKS, SimplerBridgeEnvConfig
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv, SimSetupError, check_sim_setup
 from lerobot_emma.envs.recorder import ExpertActor, rollout
-from lerobot_emma.progress import progress
+from lerobot_emma.utils.progress import progress
 
 STAND_INS = {
     "put_eggplant_in_basket": "stand-in assets: untextured eggplant, box-collider sink (see PROVENANCE.md)"

@@ -24,7 +24,7 @@ from lerobot_emma.episode import Episode
 from lerobot_emma.gripper import GripperLocatorConfig, locate_grippers
 from lerobot_emma.gripper.synthetic import IMAGE_SIZE, corrupt, perspective_camera, visible_camera
 from lerobot_emma.labels.synthetic import synthetic_trajectories
-from lerobot_emma.paths import bridge_rlds_sample_dir
+from lerobot_emma.utils.paths import bridge_rlds_sample_dir
 
 METHODS = {
     "ecot (the default)": GripperLocatorConfig(method="ecot"),

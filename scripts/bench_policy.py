@@ -30,15 +30,17 @@ import torch
 from benchlib import machine, publish
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_emma import refresh, schema
-from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma import schema
 from lerobot_emma.labels.motion import describe_motions
 from lerobot_emma.model.configuration import openvla_7b_config
 from lerobot_emma.model.generation import GenerationOutput
 from lerobot_emma.model.modeling import OpenVLAModel
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import EMMA_GRID, make_emma_pre_post_processors
-from lerobot_emma.reasoning.cot import CotFields, build_target
+from lerobot_emma.policy import refresh
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import EMMA_GRID, make_emma_pre_post_processors
+from lerobot_emma.reasoning.cot import CotFields
+from lerobot_emma.reasoning.targets import build_target
 
 CAMERA = "observation.images.image_0"
 TASK = "put the carrot on the plate"

@@ -14,9 +14,9 @@ preprocessor, forward, backward, AdamW, after two warm-up steps. The first two r
 `EmmaPolicy._head_loss` by plain autograd ops on [N, V] logits: the head applied everywhere and the
 supervised rows picked afterwards (the former full-logits loss), or applied to the supervised rows, then
 `F.cross_entropy`; all give the same loss and gradients up to float rounding. Only the last keeps freed
-memory (`lerobot_emma.cpu_memory`), so the third against the fourth is the allocator's share. The dataset
-defaults to the sim study's demos (`make sim-study` records them); any Emma dataset works. Rewrites the
-`bench_train` section of docs/benchmarks.md.
+memory (`lerobot_emma.policy.cpu_memory`), so the third against the fourth is the allocator's share. The
+dataset defaults to the sim study's demos (`make sim-study` records them); any Emma dataset works. Rewrites
+the `bench_train` section of docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -73,9 +73,9 @@ def measure(dataset: str, cot_format: str, path: str, steps: int, batch_size: in
     from lerobot.policies.factory import make_policy
     from lerobot.utils.collate import lerobot_collate_fn
 
-    from lerobot_emma.configuration_emma import EmmaConfig
-    from lerobot_emma.modeling_emma import EmmaPolicy
-    from lerobot_emma.processor_emma import INPUT_IDS, LABELS, make_emma_pre_post_processors
+    from lerobot_emma.policy.configuration_emma import EmmaConfig
+    from lerobot_emma.policy.modeling_emma import EmmaPolicy
+    from lerobot_emma.policy.processor_emma import INPUT_IDS, LABELS, make_emma_pre_post_processors
 
     head, keep_memory = PATHS[path]
     if head != "chunked":

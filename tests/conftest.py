@@ -9,7 +9,7 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from lerobot_emma.paths import shared_dir as _shared_dir
+from lerobot_emma.utils.paths import shared_dir as _shared_dir
 
 
 def _require(path: Path) -> Path:

@@ -13,7 +13,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.utils.collate import lerobot_collate_fn
 
-from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma.policy.configuration_emma import EmmaConfig
 
 
 def tiny_config(tokenizer: Path, **overrides) -> EmmaConfig:

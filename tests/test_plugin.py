@@ -29,7 +29,7 @@ def test_emma_config_is_registered_and_round_trips(tmp_path):
 
 
 def test_policy_class_and_processors_resolve_by_naming_convention():
-    from lerobot_emma.modeling_emma import EmmaPolicy
+    from lerobot_emma.policy.modeling_emma import EmmaPolicy
 
     assert get_policy_class("emma") is EmmaPolicy
     pre, post = make_pre_post_processors(EmmaConfig(device="cpu", backbone="tiny", push_to_hub=False))

@@ -20,7 +20,7 @@ from lerobot_emma.annotate.config import AnnotationRequest, AnnotationResult, An
 from lerobot_emma.annotate.parse import InvalidAnswer
 from lerobot_emma.annotate.prompt import Prompt, build_prompt
 from lerobot_emma.annotate.questions import MOVE_REASONS, SEGMENTS, Question
-from lerobot_emma.progress import LineProgress, progress
+from lerobot_emma.utils.progress import LineProgress, progress
 
 logger = logging.getLogger(__name__)
 DRY_RUN = "dry run"

@@ -20,7 +20,7 @@ import os
 import shutil
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from lerobot.datasets.aggregate import aggregate_datasets
@@ -29,14 +29,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot_emma import schema
 from lerobot_emma.annotate import AnnotatorConfig
 from lerobot_emma.annotate.release import (
-    EcotFeaturesConfig,
-    ReleasedAnnotationsConfig,
     ReleaseLookup,
     open_lookup,
-    unmatched_trajectories,
 )
 from lerobot_emma.bridge import iter_raw_candidates, iter_rlds_candidates
 from lerobot_emma.convert.card import card_kwargs, write_card
+from lerobot_emma.convert.config import BuildConfig
 from lerobot_emma.convert.episodes import (
     EpisodeSettings,
     PreparedEpisode,
@@ -49,154 +47,25 @@ from lerobot_emma.convert.episodes import (
 )
 from lerobot_emma.convert.finish import finish_dataset
 from lerobot_emma.convert.frames import extra_features
-from lerobot_emma.episode import EpisodeCandidate, EpisodeSource
-from lerobot_emma.gripper import GripperLocatorConfig
-from lerobot_emma.labels import LabelConfig
-from lerobot_emma.labels.segmentation import SEGMENT_SOURCES
-from lerobot_emma.objects import ObjectDetectorConfig
-from lerobot_emma.paths import bridge_rlds_sample_dir
-from lerobot_emma.progress import progress
-
-REPORT = "emma_build_report.json"
-MANIFEST = "emma_part.json"
-SEEN_KEYS = "emma_seen_keys.json"  # the input episodes' keys, for the release's "not in the input" count
-RELEASE_STATISTICS = "meta/emma_x_release_statistics.json"
-LISTED = 100  # report lists are cut to this many entries (the counts are whole)
-LAST_FRAME_NOTE = (
-    "the release's last frame of each trajectory has no sample (it is the last segment's look-ahead "
-    "target only): it is not written, and that segment's look-ahead index is the episode's length"
+from lerobot_emma.convert.report import (
+    REPORT,
+    SEEN_KEYS,
+    merged_release,
+    provenance,
+    read_report,
+    read_seen_keys,
+    release_frames,
+    release_report,
+    seen_keys,
+    tallies,
 )
-EXECUTORS = ("local", "slurm")
+from lerobot_emma.episode import EpisodeCandidate, EpisodeSource
+from lerobot_emma.labels import LabelConfig
+from lerobot_emma.utils.paths import bridge_rlds_sample_dir
+from lerobot_emma.utils.progress import progress
 
-
-@dataclass
-class SlurmConfig:
-    """sbatch settings of `--executor=slurm` (each shard task, and the merge and push jobs after it)."""
-
-    # Partition the jobs run on (required: clusters name theirs differently).
-    partition: str | None = None
-    # CPUs and memory per task: a shard task runs the gripper detector and the annotator's threads.
-    cpus_per_task: int = 4
-    mem_per_cpu_gb: int = 4
-    # Wall-clock limit per job (sbatch's --time).
-    time: str = "12:00:00"
-    qos: str = "normal"
-    job_name: str = "emma_build"
-    # Shell line that activates the Python environment in a job; None = the environment this command
-    # runs in (`source <venv>/bin/activate`).
-    env_command: str | None = None
-    # More sbatch directives, e.g. '--slurm.sbatch_args={"account": "robotics", "constraint": "cpu"}'.
-    sbatch_args: dict[str, str] = field(default_factory=dict)
-
-
-@dataclass
-class BuildConfig:
-    # Input format: `rlds` (TFDS `bridge_dataset` 1.0.0 shards) or `raw` (BridgeV2 JPEG + pickle folders).
-    source: str = "rlds"
-    # Input folder: the RLDS folder with dataset_info.json, or the root above the raw `*/raw/traj_group*`
-    # folders. Default: the shared real BridgeV2 sample.
-    data_dir: Path | None = None
-    # RLDS split to read.
-    split: str = "train"
-    # Output dataset folder (with several shards: one `shard-XXXXX-of-YYYYY` dataset per shard inside it).
-    root: Path = Path("outputs/datasets/bridge_emma")
-    # Hub repository id of the dataset (used for metadata, and for the push).
-    repo_id: str = "local/bridge_emma"
-    # Cameras to write as `observation.images.<name>`; an episode lacking one (all black) is skipped.
-    cameras: list[str] = field(default_factory=lambda: ["image_0"])
-    # Resize images to this square size (PIL LANCZOS, as Bridge's conversion did); None keeps the size.
-    image_size: int | None = None
-    # Store cameras as MP4 video (LeRobot's default codec settings) instead of PNG frames in the parquet.
-    use_videos: bool = True
-    # `raw`: the recorded action (continuous gripper); `relabelled`: OpenVLA's `bridge_orig` transform,
-    # state differences + binarised gripper, which drops each episode's last frame.
-    action_mode: str = "raw"
-    # Label settings: segmentation preset (`paper` or `emma_x_release`) and motion-plan wording.
-    preset: str = "paper"
-    # What cuts the segments besides the gripper: `hdbscan` (the preset's clusters of the end-effector pose)
-    # or `phases`, the recording's own phase per frame (`emma-record-expert`'s scripted demos, whose 1-6
-    # frames a phase HDBSCAN does not cut the same way twice). An episode without phases is skipped.
-    segments: str = "hdbscan"
-    motion_style: str = "emma_x"
-    # Skip episodes without a language instruction (Emma's prompt needs one).
-    skip_no_instruction: bool = True
-    # Fill the subtask / reason columns per segment (`--annotate=false` leaves them empty) with this
-    # annotator: `--annotator.backend=heuristic|openai|gemini`, see `AnnotatorConfig`. An episode whose
-    # annotation fails is skipped and reported. Remote backends cache answers in `<root>.vlm_cache.sqlite`.
-    annotate: bool = True
-    annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
-    # Released annotations instead of annotating afresh (docs/dataset.md, "Train on the released Emma-X
-    # data"): `--annotations.source=emma_x_gcot --annotations.path=<second_version.json or folder>
-    # --annotations.tag=aug_multiple_policy` gives the Emma columns the release's text, segments and
-    # pixels; `--ecot_features.path=<embodied_features_bridge.json>` gives the ECoT columns ECoT's tags
-    # and both formats ECoT's gripper track. An episode keeps the release's frames only. The annotator
-    # and gripper locator then fill only what the releases lack, and the report counts what they did.
-    annotations: ReleasedAnnotationsConfig = field(default_factory=ReleasedAnnotationsConfig)
-    ecot_features: EcotFeaturesConfig = field(default_factory=EcotFeaturesConfig)
-    # With released annotations: skip input episodes neither release has (default: label and annotate
-    # them here as configured, which the report lists).
-    skip_unreleased: bool = False
-    # Fill the gripper-pixel columns: `--gripper_locator.method=ecot|projection|detector|none` (OWLv2 + SAM
-    # detections; `ecot`, the default, is ECoT's track and mask pixel rule, which Emma-X's and ECoT's
-    # released pixels are; `projection` our camera fit); see GripperLocatorConfig.
-    gripper_locator: GripperLocatorConfig = field(default_factory=GripperLocatorConfig)
-    # Boxes for ECoT's VISIBLE OBJECTS where the source has none: `--object_detector.method=owlv2` detects
-    # the instruction's object and target in every frame of the first camera; see ObjectDetectorConfig.
-    object_detector: ObjectDetectorConfig = field(default_factory=ObjectDetectorConfig)
-    # Sharding: this job writes the episodes whose ordinal modulo num_shards equals shard_index.
-    num_shards: int = 1
-    shard_index: int = 0
-    # Orchestration (`lerobot_emma.convert.scale`, needs the `scale` extra): `local` or `slurm` runs the
-    # num_shards shard builds as datatrove tasks, then merges them into `root`, then pushes (with
-    # --push_to_hub), each step depending on the one before. Rerunning the same command redoes only the
-    # unfinished tasks, and a task resumes its own shard's parts. None = this process builds one shard.
-    executor: str | None = None
-    # Shard tasks running at once (local: processes; slurm: array jobs at once, -1 = no limit). The
-    # annotator's concurrency and requests_per_minute are shared among them.
-    workers: int = 1
-    # datatrove's logs and completion markers; None = `<root>.datatrove`.
-    logging_dir: Path | None = None
-    slurm: SlurmConfig = field(default_factory=SlurmConfig)
-    # Episodes per part (the unit of atomic writes and of work lost when killed).
-    episodes_per_part: int = 100
-    # Convert only the first N episodes of this shard (None = all).
-    limit: int | None = None
-    # Continue an interrupted run in the same root; `overwrite` deletes a previous one instead.
-    resume: bool = False
-    overwrite: bool = False
-    # Upload the finished dataset with LeRobot's `push_to_hub` (needs a Hub token and network).
-    push_to_hub: bool = False
-    private: bool = False
-
-    def __post_init__(self) -> None:
-        if self.source not in ("rlds", "raw"):
-            raise ValueError(f"source must be 'rlds' or 'raw', got {self.source!r}")
-        if self.action_mode not in ("raw", "relabelled"):
-            raise ValueError(f"action_mode must be 'raw' or 'relabelled', got {self.action_mode!r}")
-        if self.segments not in SEGMENT_SOURCES:
-            raise ValueError(f"segments must be 'hdbscan' or 'phases', got {self.segments!r}")
-        if not 0 <= self.shard_index < self.num_shards:
-            raise ValueError(f"shard_index must be in [0, {self.num_shards}), got {self.shard_index}")
-        if self.episodes_per_part < 1:
-            raise ValueError(f"episodes_per_part must be >= 1, got {self.episodes_per_part}")
-        if not self.cameras:
-            raise ValueError("cameras must name at least one camera, e.g. ['image_0']")
-        if self.resume and self.overwrite:
-            raise ValueError("choose one of resume and overwrite")
-        if self.executor is not None and self.executor not in EXECUTORS:
-            raise ValueError(f"executor must be one of {EXECUTORS} or None, got {self.executor!r}")
-        if self.executor and self.shard_index:
-            raise ValueError("with --executor every shard is a task: leave shard_index at 0")
-        if self.workers < 1 and not (self.workers == -1 and self.executor == "slurm"):
-            raise ValueError(f"workers must be >= 1 (-1: no limit, slurm only), got {self.workers}")
-        if self.executor == "slurm" and not self.slurm.partition:
-            raise ValueError("--executor=slurm needs --slurm.partition=<your cluster's partition>")
-
-    @property
-    def dataset_root(self) -> Path:
-        if self.num_shards == 1:
-            return self.root
-        return self.root / f"shard-{self.shard_index:05d}-of-{self.num_shards:05d}"
+MANIFEST = "emma_part.json"
+RELEASE_STATISTICS = "meta/emma_x_release_statistics.json"
 
 
 @dataclass
@@ -403,83 +272,6 @@ def write_parts(
         part.commit()
 
 
-def provenance(cfg: BuildConfig, source: EpisodeSource | None = None) -> dict:
-    """The settings that decide the dataset's content, for the card and the report."""
-    if source is None:
-        settings = {key: getattr(cfg, key) for key in ("source", "split")}
-        settings["data_dir"] = str(cfg.data_dir or bridge_rlds_sample_dir())
-    else:
-        settings = dict(source.settings)
-    keys = ("cameras", "image_size", "action_mode", "preset", "segments", "motion_style", "num_shards")
-    settings.update({key: getattr(cfg, key) for key in keys})
-    settings["annotator"] = (
-        f"{cfg.annotator.backend} ({cfg.annotator.model_name})"
-        + (", with ECoT move reasons" if cfg.annotator.move_reasoning else "")
-        if cfg.annotate
-        else "none"
-    )
-    locator = cfg.gripper_locator
-    settings["gripper_locator"] = locator.method
-    if locator.method != "none":  # which mask pixel the detections took
-        settings["gripper_pixel_rule"] = locator.pixel_rule if locator.use_sam else "box"
-    settings["object_detector"] = cfg.object_detector.method
-    if cfg.annotations.source != "none":
-        settings["annotations"] = f"{cfg.annotations.source} {cfg.annotations.tag} ({cfg.annotations.file()})"
-    if cfg.ecot_features.path is not None:
-        settings["ecot_features"] = str(cfg.ecot_features.path)
-    return settings
-
-
-def tallies(converted: list[dict]) -> dict[str, Counter]:
-    """The report's counts over converted episodes (manifest entries): what the gripper locator and the
-    annotator said (in how many episodes), and how many frames have each ECoT value unknown (ECoT's `""`)."""
-    return {
-        "gripper_notes": Counter(item["gripper"] for item in converted if "gripper" in item),
-        "annotation_notes": Counter(item["annotation"] for item in converted if "annotation" in item),
-        "objects_notes": Counter(item["objects"] for item in converted if "objects" in item),
-        "ecot_unknown_frames": sum((Counter(item.get("ecot_unknown", {})) for item in converted), Counter()),
-    }
-
-
-def release_frames(converted: list[dict]) -> Counter:
-    """The release's per-frame counts (`ReleasedEpisode.counts`) summed over converted episodes."""
-    return sum((Counter(item["release"]) for item in converted if "release" in item), Counter())
-
-
-def _seen_keys(manifests: list[dict]) -> list[str]:
-    """The keys of the input episodes these parts read (converted, or skipped once read)."""
-    items = [item for m in manifests for item in m["converted"] + m["skipped"]]
-    return sorted({item["key"] for item in items if "key" in item})
-
-
-def _listed(values: list[str]) -> dict:
-    return {"count": len(values), "first": values[:LISTED]}
-
-
-def release_report(release: ReleaseLookup, converted: list[dict], seen: list[str], counts: Counter) -> dict:
-    """The report's `release` section: what the releases gave, what they lacked and what was rejected."""
-    indexes = {"emma_x": release.emma_x, "ecot_features": release.ecot}
-    files = {
-        name: {
-            "file": index.meta["source"],
-            **{k: int(index.meta[k]) for k in ("records", "rejected", "duplicates")},
-        }
-        for name, index in indexes.items()
-        if index is not None
-    }
-    rejected = [
-        line for index in indexes.values() if index is not None for line in index.unkeyed_rejections()
-    ]
-    return {
-        "files": files,
-        "frames": dict(counts),
-        "input_episodes_not_in_the_release": _listed([i["key"] for i in converted if "release" not in i]),
-        "release_trajectories_not_in_the_input": _listed(list(unmatched_trajectories(release, set(seen)))),
-        "rejected_without_a_trajectory_key": _listed(rejected),
-        "last_frame": LAST_FRAME_NOTE,
-    }
-
-
 def assemble(
     parts: list[Path],
     root: Path,
@@ -543,7 +335,7 @@ def build(cfg: BuildConfig, source: EpisodeSource | None = None) -> BuildSummary
     skipped = [item for m in manifests for item in m["skipped"]]
     converted_items = [item for m in manifests for item in m["converted"]]
     counts = tallies(converted_items)
-    seen = _seen_keys(manifests)
+    seen = seen_keys(manifests)
     section = (
         None
         if release is None
@@ -574,27 +366,6 @@ def push(root: Path, cfg: BuildConfig, source: EpisodeSource | None = None) -> N
     LeRobotDataset(cfg.repo_id, root=root).push_to_hub(private=cfg.private, **card)
 
 
-def read_report(root: Path) -> dict:
-    return json.loads((root / REPORT).read_text())
-
-
-def read_seen_keys(root: Path) -> list[str]:
-    return json.loads((root / SEEN_KEYS).read_text())
-
-
-def _merged_release(reports: list[dict], release: ReleaseLookup, seen: list[str]) -> dict:
-    """The shards' `release` sections as one, recounted against all the shards' input episodes."""
-    sections = [report.get("release", {}) for report in reports]
-    frames = sum((Counter(section.get("frames", {})) for section in sections), Counter())
-    merged = release_report(release, [], seen, frames)
-    lacking = [section.get("input_episodes_not_in_the_release", {}) for section in sections]
-    merged["input_episodes_not_in_the_release"] = {
-        "count": sum(part.get("count", 0) for part in lacking),
-        "first": [key for part in lacking for key in part.get("first", [])][:LISTED],
-    }
-    return merged
-
-
 def merge(
     inputs: list[Path], output: Path, repo_id: str, release: ReleaseLookup | None = None
 ) -> BuildSummary:
@@ -607,7 +378,7 @@ def merge(
         name: sum((Counter(report.get(name, {})) for report in reports), Counter()) for name in tallies([])
     }
     seen = sorted({key for path in inputs if (path / SEEN_KEYS).exists() for key in read_seen_keys(path)})
-    section = None if release is None else _merged_release(reports, release, seen)
+    section = None if release is None else merged_release(reports, release, seen)
     statistics = next((p / RELEASE_STATISTICS for p in inputs if (p / RELEASE_STATISTICS).exists()), None)
     converted = assemble(
         inputs,

@@ -17,10 +17,12 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_emma.cli import parse_config, setup_console
-from lerobot_emma.convert.builder import REPORT, BuildConfig, BuildSummary, build, merge, read_report
+from lerobot_emma.convert.builder import BuildSummary, build, merge
+from lerobot_emma.convert.config import BuildConfig
+from lerobot_emma.convert.report import REPORT, read_report
 from lerobot_emma.labels import segment_timeline
 from lerobot_emma.schema import SEGMENT_INDEX
+from lerobot_emma.utils.cli import parse_config, setup_console
 
 
 def print_summary(summary: BuildSummary) -> None:

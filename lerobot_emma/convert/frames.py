@@ -8,8 +8,8 @@ import numpy as np
 
 from lerobot_emma import schema
 from lerobot_emma.episode import Episode
-from lerobot_emma.images import squash
 from lerobot_emma.labels import TrajectoryLabels, binarize_gripper, ecot
+from lerobot_emma.utils.images import squash
 
 # Written only for episodes that carry phases (`Episode.phases`, e.g. scripted-expert rollouts), so
 # BridgeV2 datasets keep exactly the schema's columns.

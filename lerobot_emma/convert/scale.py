@@ -27,7 +27,9 @@ from datatrove.executor import LocalPipelineExecutor, SlurmPipelineExecutor
 from datatrove.pipeline.base import PipelineStep
 
 from lerobot_emma.annotate import AnnotatorConfig
-from lerobot_emma.convert.builder import REPORT, BuildConfig, build, discard, merge, push, release_lookup
+from lerobot_emma.convert.builder import build, discard, merge, push, release_lookup
+from lerobot_emma.convert.config import BuildConfig
+from lerobot_emma.convert.report import REPORT
 
 STEPS = ("shards", "merge", "push")
 

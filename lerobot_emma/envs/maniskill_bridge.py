@@ -30,7 +30,7 @@ import torch
 
 from lerobot_emma.envs.conventions import bridge_state, bridge_to_env_action, pixel_fractions, project_points
 from lerobot_emma.envs.simpler_bridge import CONTROL_FPS, GRIPPER_PX_KEY, OBJECT_BOXES_KEY, resolve_task
-from lerobot_emma.images import squash
+from lerobot_emma.utils.images import squash
 
 CAMERA = "3rd_view_camera"  # the Bridge twins' over-the-shoulder camera (Bridge's image_0)
 TCP_LINK = "ee_gripper_link"  # between the fingertips; the controller's end-effector link

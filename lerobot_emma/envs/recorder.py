@@ -24,7 +24,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from lerobot_emma.cli import parse_config, setup_console
 from lerobot_emma.convert import BuildConfig, BuildSummary, build
 from lerobot_emma.convert.episodes import SkipEpisode
 from lerobot_emma.envs.expert import OPEN, BridgeExpert, ExpertConfig, expert_config
@@ -36,6 +35,7 @@ from lerobot_emma.envs.simpler_bridge import (
     SimplerBridgeEnvConfig,
 )
 from lerobot_emma.episode import Episode, EpisodeCandidate, EpisodeSource
+from lerobot_emma.utils.cli import parse_config, setup_console
 
 SOURCE_PREFIX = "maniskill3/"  # Episode.source = maniskill3/<env id>; Episode.episode_id = the seed
 

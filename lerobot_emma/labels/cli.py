@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_emma.bridge import iter_rlds_candidates
-from lerobot_emma.cli import parse_config
 from lerobot_emma.episode import Episode
 from lerobot_emma.labels.gripper import binarize_gripper
 from lerobot_emma.labels.segmentation import PRESETS, SegmentationConfig, segment_timeline
 from lerobot_emma.labels.trajectory import LabelConfig, LabelResult, TrajectoryLabels, iter_label_trajectories
-from lerobot_emma.paths import bridge_rlds_sample_dir
+from lerobot_emma.utils.cli import parse_config
+from lerobot_emma.utils.paths import bridge_rlds_sample_dir
 
 PAPER_FRAMES_PER_SEGMENT = 5.5
 PAPER_SEGMENTS_PER_TRAJECTORY = 6.9

@@ -23,7 +23,7 @@ from lerobot_emma.labels.segmentation import (
     segmentation_preset,
 )
 from lerobot_emma.labels.validation import ACTION_DIM, STATE_DIM, check_array, check_timestamps
-from lerobot_emma.progress import progress as progress_bar
+from lerobot_emma.utils.progress import progress as progress_bar
 
 
 @dataclass(frozen=True)

@@ -11,15 +11,11 @@ from lerobot_emma.reasoning.cot import (
     CotFields,
     ParsedReasoning,
     TargetIds,
-    action_prefix_ids,
     bins_to_ids,
-    build_target,
     ids_to_bins,
-    parse_generated,
-    parse_text,
-    target_text,
 )
 from lerobot_emma.reasoning.normalization import BoundsQ99
+from lerobot_emma.reasoning.parse import parse_generated, parse_text
 from lerobot_emma.reasoning.prompts import (
     SPACE_PIECE,
     ecot_prompt,
@@ -30,6 +26,7 @@ from lerobot_emma.reasoning.prompts import (
     openvla_prompt_ids,
     pure_prompt,
 )
+from lerobot_emma.reasoning.targets import action_prefix_ids, build_target, target_text
 
 __all__ = [
     "COT_FORMATS",

@@ -21,9 +21,9 @@ import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from PIL import Image
 
-from lerobot_emma.processor_emma import EMMA_GRID
-from lerobot_emma.progress import progress
+from lerobot_emma.policy.processor_emma import EMMA_GRID
 from lerobot_emma.reasoning.cot import ParsedReasoning
+from lerobot_emma.utils.progress import progress
 from lerobot_emma.viz.overlay import annotated_frame, caption_lines, same_size, segment_colour
 from lerobot_emma.viz.video import write_video
 

@@ -31,7 +31,7 @@ from release_fixtures import (
 from lerobot_emma import schema
 from lerobot_emma.annotate.release import EcotFeaturesConfig, ReleasedAnnotationsConfig
 from lerobot_emma.convert import BuildConfig, build, read_report
-from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, make_emma_pre_post_processors
+from lerobot_emma.policy.processor_emma import ATTENTION_MASK, INPUT_IDS, make_emma_pre_post_processors
 
 REPO_ID = "local/bridge_emma"
 

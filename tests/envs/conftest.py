@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_emma.paths import shared_dir
+from lerobot_emma.utils.paths import shared_dir
 
 # ManiSkill reads MS_ASSET_DIR once, at import: point it at the shared assets before anything imports it.
 os.environ.setdefault("MS_ASSET_DIR", str(shared_dir() / "data" / "maniskill_bridge_assets"))

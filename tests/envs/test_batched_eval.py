@@ -10,10 +10,10 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.scripts.lerobot_eval import eval_policy
 
-from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.envs import SimplerBridgeEnvConfig
 from lerobot_emma.envs.expert import BridgeExpert, expert_config
 from lerobot_emma.envs.maniskill_bridge import SimplerBridgeEnv
+from lerobot_emma.policy.configuration_emma import EmmaConfig
 
 LAYOUTS = 2
 REAL_STEP = SimplerBridgeEnv.step

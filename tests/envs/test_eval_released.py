@@ -1,19 +1,17 @@
-"""`scripts/eval_released.py` end to end on a tiny random checkpoint in the released layout: export with the
+"""`emma-eval-released` end to end on a tiny random checkpoint in the released layout: export with the
 preset, `lerobot-eval` in the Bridge twins and in LIBERO, the table; the logs name the preset and the key."""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from policy_fixtures import write_released_checkpoint
 from test_libero import CONFIG_DIR, LIBERO_MISSING
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "eval_released.py"
+from lerobot_emma.study.released import main
+
 ACTION = {"q01": [-0.03] * 6 + [0.0], "q99": [0.03] * 6 + [1.0], "mask": [True] * 6 + [False]}
 NORM_STATS = {"bridge_orig": {"action": ACTION}, "libero_spatial_no_noops": {"action": ACTION}}
 
@@ -24,22 +22,33 @@ def released(tmp_path_factory, llama2_tokenizer_model: Path) -> Path:
     return write_released_checkpoint(folder, llama2_tokenizer_model, NORM_STATS)
 
 
-def eval_released(released: Path, out: Path, *flags: str) -> str:
-    command = [sys.executable, str(SCRIPT), f"--checkpoint={released}", "--device=cpu", f"--out={out}"]
-    command += ["--episodes=1", "--policy_flag=--policy.dtype=float32", *flags]
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-    env["LIBERO_CONFIG_PATH"] = str(CONFIG_DIR)
-    result = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env)
-    log = result.stdout + result.stderr
-    assert result.returncode == 0, log[-4000:]
-    return log
+@pytest.fixture
+def eval_released(monkeypatch, capfd):
+    """`emma-eval-released` in this process (its `emma-export-base` and `lerobot-eval` run as commands,
+    as for a user); the log of all three."""
+    for key, value in {
+        "MUJOCO_GL": "egl",
+        "PYOPENGL_PLATFORM": "egl",
+        "LIBERO_CONFIG_PATH": str(CONFIG_DIR),
+    }.items():
+        monkeypatch.setenv(key, value)
+
+    def run(released: Path, out: Path, *flags: str) -> str:
+        main([f"--checkpoint={released}", "--device=cpu", f"--out={out}", "--episodes=1",
+              "--policy_flag=--policy.dtype=float32", *flags])  # fmt: skip
+        captured = capfd.readouterr()
+        return captured.out + captured.err
+
+    return run
 
 
 @pytest.mark.parametrize(
     ("preset", "more"),
     [("openvla_release", []), ("emma_x_release", ["--policy_flag=--policy.max_new_tokens=12"])],
 )
-def test_a_released_checkpoint_in_the_bridge_twins(sim_ready, released, tmp_path, preset, more):
+def test_a_released_checkpoint_in_the_bridge_twins(
+    sim_ready, released, eval_released, tmp_path, preset, more
+):
     flags = ["--tasks", "put_carrot_on_plate", "--eval_flag=--env.episode_length=2", *more]
     log = eval_released(released, tmp_path, f"--preset={preset}", *flags)
     assert f"emma: preset {preset}" in log and "norm_stats['bridge_orig']" in log
@@ -51,9 +60,9 @@ def test_a_released_checkpoint_in_the_bridge_twins(sim_ready, released, tmp_path
 
 @pytest.mark.skipif(
     LIBERO_MISSING is not None,
-    reason=f"{LIBERO_MISSING}: run `.venv/bin/python scripts/setup_libero.py` (or `make sim-setup`)",
+    reason=f"{LIBERO_MISSING}: run `python -m lerobot_emma.setup.libero` (or `make sim-setup`)",
 )
-def test_a_released_libero_fine_tune_in_libero(released, tmp_path):
+def test_a_released_libero_fine_tune_in_libero(released, eval_released, tmp_path):
     flags = ["--preset=openvla_libero_release", "--suite=libero_spatial", "--tasks", "0"]
     flags += ["--eval_flag=--env.episode_length=3"]
     log = eval_released(released, tmp_path, *flags)

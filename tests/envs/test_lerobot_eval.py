@@ -15,7 +15,7 @@ from lerobot.policies.factory import make_policy
 from policy_fixtures import run_module, tiny_config
 
 from lerobot_emma.envs import SimplerBridgeEnvConfig
-from lerobot_emma.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 
 EVAL_STEPS = 2
 

@@ -1,6 +1,6 @@
 """Emma on LeRobot's own LIBERO env: the gripper conversion, and `lerobot-eval --env.type=libero` end to end.
 
-The end-to-end test runs only after `scripts/setup_libero.py` (hf-libero, the asset wheels, LIBERO's
+The end-to-end test runs only after `lerobot_emma.setup.libero` (hf-libero, the asset wheels, LIBERO's
 `config.yaml`); it skips, naming what is missing, otherwise. It evaluates a tiny random-weight checkpoint
 shaped like a Bridge-trained one (camera `observation.images.image_0`, a 7-D state with its statistics) for
 one short episode: what is checked is that the flags below are all such a checkpoint needs, not its skill.
@@ -21,8 +21,8 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from policy_fixtures import tiny_config
 
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 from lerobot_emma.reasoning.gripper_conventions import bridge_to_libero_gripper, transform_gripper
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -124,7 +124,7 @@ def bridge_like_checkpoint(llama2_tokenizer_model: Path, tmp_path: Path) -> Path
 
 @pytest.mark.skipif(
     LIBERO_MISSING is not None,
-    reason=f"{LIBERO_MISSING}: run `.venv/bin/python scripts/setup_libero.py` (or `make sim-setup`)",
+    reason=f"{LIBERO_MISSING}: run `python -m lerobot_emma.setup.libero` (or `make sim-setup`)",
 )
 def test_lerobot_eval_on_libero(bridge_like_checkpoint: Path, tmp_path: Path):
     out = tmp_path / "eval"

@@ -1,7 +1,15 @@
-"""`scripts/sim_study.py` end to end at CI size: one training layout (one demo), a few
-training steps per variant, a 3-step evaluation on the training layout and a held-out one; then a rerun
-that resumes from every stage's output; one ablation stands for the three. No success bar: a 3-step tiny
-policy does not act."""
+"""The package as a user installs it: the wheel built from this checkout, `pip install`ed into a fresh venv,
+then `emma-sim-setup` and a CI-sized `emma-sim-study` from an empty folder, no checkout on `sys.path`.
+
+The study at CI size: one training layout (one demo), a few training steps per variant, a 3-step evaluation
+on the training layout and a held-out one; then a rerun that resumes from every stage's output; one
+ablation stands for the three. No success bar: a 3-step tiny policy does not act.
+
+The fresh venv gets the wheel alone (`--no-deps`): the dependencies (torch, lerobot, mani-skill, ... some
+GB) are this environment's, seen through a `.pth` line, which adds their folder to `sys.path` without
+running the `.pth` files in it, so the editable install of the checkout stays out. `long`: about 12
+minutes, run by `make test-long` (CI runs it).
+"""
 
 from __future__ import annotations
 
@@ -9,13 +17,19 @@ import json
 import os
 import subprocess
 import sys
+import sysconfig
+import venv
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
+pytestmark = pytest.mark.long
+
+REPO = Path(__file__).resolve().parents[2]
 ABLATION = "emma_x w/o motion plan"
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "sim_study.py"
 FLAGS = [
     "--train-layouts=0",
     "--eval-layouts=1",
@@ -33,13 +47,43 @@ FLAGS = [
 ]
 
 
-def _study(out: Path, shared_dir: Path) -> str:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EMMA_SHARED": str(shared_dir)}
-    command = [sys.executable, str(SCRIPT), f"--out={out}", *FLAGS]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env, cwd=out.parent)
+def _run(command: list[str], cwd: Path, env: dict[str, str], timeout: int = 900) -> str:
+    result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
     log = result.stdout + result.stderr
-    assert result.returncode == 0, log[-3000:]
+    assert result.returncode == 0, f"{' '.join(command[:3])} failed:\n{log[-3000:]}"
     return log
+
+
+def _wheel(out: Path) -> Path:
+    """The wheel of this checkout (offline: this environment's setuptools builds it)."""
+    command = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(out)]
+    _run([*command, str(REPO)], REPO, dict(os.environ))
+    [wheel] = out.glob("lerobot_policy_emma-*.whl")
+    return wheel
+
+
+def _fresh_venv(folder: Path, wheel: Path) -> Path:
+    """A new venv with the wheel installed; its bin folder."""
+    venv.create(folder, with_pip=True)
+    purelib = sysconfig.get_path("purelib", vars={"base": str(folder), "platbase": str(folder)})
+    Path(purelib, "dependencies.pth").write_text(sysconfig.get_path("purelib") + "\n")
+    bin_dir = folder / "bin"
+    _run([str(bin_dir / "python"), "-m", "pip", "install", "--quiet", "--no-deps", str(wheel)], folder, {})
+    return bin_dir
+
+
+def _user_env(bin_dir: Path, shared_dir: Path) -> dict[str, str]:
+    """A user's shell: the fresh venv first on PATH, nothing of the checkout's environment on it."""
+    keep = ("HOME", "LANG", "TMPDIR")
+    env = {key: os.environ[key] for key in keep if key in os.environ}
+    return env | {"PATH": f"{bin_dir}:/usr/bin:/bin", "HF_HUB_OFFLINE": "1", "EMMA_SHARED": str(shared_dir)}
+
+
+def _sourced(env_sh: Path, env: dict[str, str]) -> dict[str, str]:
+    """The variables `source <sim-dir>/env.sh` sets."""
+    dump = _run(["bash", "-c", f"source {env_sh} && env -0"], env_sh.parent, env)
+    pairs = (item.split("=", 1) for item in dump.split("\0") if "=" in item)
+    return {key: value for key, value in pairs}
 
 
 def _frames(root: Path) -> dict[str, np.ndarray]:
@@ -56,9 +100,25 @@ def _frames(root: Path) -> dict[str, np.ndarray]:
     return {key: np.array([row for t in tables for row in t.column(key).to_pylist()]) for key in columns}
 
 
-def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_path: Path):
-    out = tmp_path / "study"
-    log = _study(out, shared_dir)
+def test_the_installed_wheel_sets_up_the_sim_and_runs_the_study(sim_ready, shared_dir: Path, tmp_path: Path):
+    wheel = _wheel(tmp_path / "dist")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "lerobot_emma/study/cli.py" in names and "lerobot_emma/setup/simulators.py" in names
+    assert not [name for name in names if name.startswith(("tests/", "scripts/"))]
+    bin_dir = _fresh_venv(tmp_path / "venv", wheel)
+    user = tmp_path / "user"  # an empty folder: no checkout, no .sim
+    user.mkdir()
+    env = _user_env(bin_dir, shared_dir)
+    where = _run(
+        [str(bin_dir / "python"), "-c", "import lerobot_emma; print(lerobot_emma.__file__)"], user, env
+    )
+    assert where.strip().startswith(str(tmp_path / "venv"))  # the wheel's copy, not the checkout's
+
+    setup = _run([str(bin_dir / "emma-sim-setup"), "--skip-libero"], user, env)  # the study needs no LIBERO
+    assert "ManiSkill assets: " in setup and "renderer: " in setup
+    env = _sourced(user / ".sim" / "env.sh", env)
+    out = user / "study"
+    log = _run([str(bin_dir / "emma-sim-study"), f"--out={out}", *FLAGS], user, env)
     study = json.loads((out / "study.json").read_text())
     rows = {(row["variant"], row["layouts"]): row for row in study["rows"]}
     assert set(rows) == {
@@ -120,7 +180,7 @@ def test_sim_study_runs_end_to_end_and_resumes(sim_ready, shared_dir: Path, tmp_
     assert background["weights"] == "emma_x" and set(background["successes"]) == {"0"}
     assert "action_accuracy" not in background and "emma_x's checkpoint with" in log
 
-    rerun = _study(out, shared_dir)
+    rerun = _run([str(bin_dir / "emma-sim-study"), f"--out={out}", *FLAGS], user, env)
     assert "[demos]" in rerun and "exists: kept" in rerun
     assert rerun.count("checkpoint exists: kept") == 5  # the background row's emma_x once more
     assert "lerobot-eval on layouts" not in rerun

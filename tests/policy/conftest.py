@@ -11,7 +11,7 @@ from lerobot.policies.factory import make_policy
 from policy_fixtures import tiny_config
 
 from lerobot_emma.convert import BuildConfig, build
-from lerobot_emma.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 
 REPO_ID = "local/bridge_sample_emma"
 

@@ -11,11 +11,11 @@ from lerobot.policies.factory import make_policy
 from policy_fixtures import raw_batch, tiny_config, training_dataset
 from test_lerobot_train import LOSS, lerobot_train
 
-from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.head_loss import HeadLoss
 from lerobot_emma.model.modeling import IGNORE_INDEX
-from lerobot_emma.processor_emma import ACTION_MASK, LABELS, make_emma_pre_post_processors
-from lerobot_emma.reasoning.cot import parse_generated
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.processor_emma import ACTION_MASK, LABELS, make_emma_pre_post_processors
+from lerobot_emma.reasoning.parse import parse_generated
 
 CHUNK = 3
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 from policy_fixtures import raw_batch
 
-from lerobot_emma.configuration_emma import EmmaConfig
-from lerobot_emma.processor_emma import ACTION_MASK, INPUT_IDS
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.processor_emma import ACTION_MASK, INPUT_IDS
 
 BINS = 3
 

@@ -10,11 +10,12 @@ import pytest
 import torch
 from test_reuse import _batch, _policy, _scripted, _step, _target_rows
 
-from lerobot_emma import refresh
 from lerobot_emma.labels.motion import describe_motions
 from lerobot_emma.model.streams import advance
-from lerobot_emma.reasoning.cot import CotFields, build_target
-from lerobot_emma.refresh import reasoning_prefix
+from lerobot_emma.policy import refresh
+from lerobot_emma.policy.refresh import reasoning_prefix
+from lerobot_emma.reasoning.cot import CotFields
+from lerobot_emma.reasoning.targets import build_target
 
 BACKGROUND = {"reasoning_refresh": "background"}
 GENERATE_FIRST = {**BACKGROUND, "background_first_step": "generate"}  # a scripted first reasoning

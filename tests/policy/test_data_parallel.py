@@ -11,7 +11,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 from policy_fixtures import raw_batch, run_module
 
-from lerobot_emma.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
 
 LEROBOT_TRAIN = Path(sys.executable).parent / "lerobot-train"
 

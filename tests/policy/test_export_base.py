@@ -20,9 +20,9 @@ from peft import PeftConfig, PeftModel
 from policy_fixtures import raw_batch, run_module
 from safetensors import safe_open
 
-from lerobot_emma import export_base
 from lerobot_emma.model import OpenVLAModel, tiny_config
-from lerobot_emma.modeling_emma import LLM_LINEAR, EmmaPolicy, build_backbone
+from lerobot_emma.policy import export_base
+from lerobot_emma.policy.modeling_emma import LLM_LINEAR, EmmaPolicy, build_backbone
 
 LOSS = re.compile(r"step:(\d+) .*? loss:([0-9.]+)")
 STEPS = 2
@@ -73,7 +73,7 @@ def test_a_tiny_export_without_a_dataset(tmp_path, monkeypatch):
         raise AssertionError("from_pretrained built the backbone from config.backbone")
 
     expected = build_backbone(EmmaPolicy.config_class(backbone="tiny", dtype="float32")).state_dict()
-    monkeypatch.setattr("lerobot_emma.modeling_emma.build_backbone", refuse)
+    monkeypatch.setattr("lerobot_emma.policy.modeling_emma.build_backbone", refuse)
     loaded = EmmaPolicy.from_pretrained(output)
     assert all(torch.equal(loaded.model.state_dict()[k], v) for k, v in expected.items())
     assert weights.keys() == {f"model.{k}" for k in expected}

@@ -9,7 +9,7 @@ import torch
 from lerobot.policies.factory import make_policy
 from policy_fixtures import raw_batch, tiny_config, training_dataset
 
-from lerobot_emma.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 
 TOLERANCE = 1e-6
 

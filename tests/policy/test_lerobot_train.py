@@ -10,7 +10,7 @@ import torch
 from policy_fixtures import run_module
 from safetensors import safe_open
 
-from lerobot_emma.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
 
 LOSS = re.compile(r"step:(\d+) .*? loss:([0-9.]+)")
 

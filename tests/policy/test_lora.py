@@ -10,10 +10,10 @@ import torch
 from policy_fixtures import raw_batch, tiny_config
 from safetensors import safe_open
 
-from lerobot_emma import modeling_emma
 from lerobot_emma.model import OpenVLAModel
 from lerobot_emma.model import tiny_config as tiny_backbone_config
-from lerobot_emma.modeling_emma import LLM_LINEAR, EmmaPolicy, build_backbone
+from lerobot_emma.policy import modeling_emma
+from lerobot_emma.policy.modeling_emma import LLM_LINEAR, EmmaPolicy, build_backbone
 
 INDICES = [0, 7]
 LLM_LAYERS = 2  # tiny_config's Llama

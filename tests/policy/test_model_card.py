@@ -10,7 +10,7 @@ from lerobot.configs.default import DatasetConfig, PeftConfig
 from lerobot.configs.train import TrainPipelineConfig
 from policy_fixtures import tiny_config
 
-from lerobot_emma.model_card import EMMA_X_PAPER, OPENVLA_PAPER, build_model_card
+from lerobot_emma.policy.model_card import EMMA_X_PAPER, OPENVLA_PAPER, build_model_card
 
 DATASET = "someone/bridge_emma"
 

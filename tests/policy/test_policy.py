@@ -11,10 +11,11 @@ from lerobot.policies.factory import get_policy_class
 from lerobot.processor import PolicyProcessorPipeline
 from policy_fixtures import raw_batch
 
-from lerobot_emma import refresh, schema
+from lerobot_emma import schema
 from lerobot_emma.model.generation import GenerationOutput
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
+from lerobot_emma.policy import refresh
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
 from lerobot_emma.reasoning.cot import ParsedReasoning
 
 INDICES = [0, 3, 7, 12]
@@ -145,7 +146,7 @@ def test_a_well_formed_generation_is_parsed_and_its_actions_executed(make_tiny, 
 def test_the_scheduler_preset_is_constant_by_default_and_cosine_on_request():
     from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 
-    from lerobot_emma.configuration_emma import EmmaConfig
+    from lerobot_emma.policy.configuration_emma import EmmaConfig
 
     assert EmmaConfig(device="cpu").get_scheduler_preset() is None  # OpenVLA's constant rate
     preset = EmmaConfig(device="cpu", optimizer_lr=1e-3, scheduler_decay_steps=500, scheduler_warmup_steps=50)

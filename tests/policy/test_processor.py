@@ -15,10 +15,10 @@ from lerobot.processor import (
 from policy_fixtures import raw_batch, tiny_config
 
 from lerobot_emma import schema
-from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model import tiny_config as backbone_tiny_config
 from lerobot_emma.model.modeling import IGNORE_INDEX
-from lerobot_emma.processor_emma import (
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.processor_emma import (
     ACTION_MASK,
     ATTENTION_MASK,
     INPUT_IDS,
@@ -34,7 +34,7 @@ from lerobot_emma.processor_emma import (
     make_emma_pre_post_processors,
     pixel_on_grid,
 )
-from lerobot_emma.reasoning.cot import parse_generated
+from lerobot_emma.reasoning.parse import parse_generated
 from lerobot_emma.reasoning.prompts import VICUNA_SYSTEM_PROMPT, emma_x_prompt_ids
 
 STANDARD_STEPS = {

@@ -16,12 +16,12 @@ from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
 from policy_fixtures import write_released_checkpoint
 
-from lerobot_emma import export_base
-from lerobot_emma.configuration_emma import RELEASE_PRESETS, EmmaConfig
 from lerobot_emma.model import generate_action_ids
 from lerobot_emma.model.eval_images import eval_image
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import INPUT_IDS, PIXEL_VALUES, PROMPT_LENGTH
+from lerobot_emma.policy import export_base
+from lerobot_emma.policy.configuration_emma import RELEASE_PRESETS, EmmaConfig
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import INPUT_IDS, PIXEL_VALUES, PROMPT_LENGTH
 from lerobot_emma.reasoning import ActionTokenizer
 
 # Three entries with different masks, as a multi-dataset checkpoint holds them (openvla.md §8).

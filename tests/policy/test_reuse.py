@@ -12,14 +12,16 @@ import pytest
 import torch
 from policy_fixtures import raw_batch
 
-from lerobot_emma import refresh, schema
-from lerobot_emma.configuration_emma import EmmaConfig
+from lerobot_emma import schema
 from lerobot_emma.model.generation import GenerationOutput
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
+from lerobot_emma.policy import refresh
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT_LENGTH
+from lerobot_emma.policy.refresh import reasoning_prefix
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
-from lerobot_emma.reasoning.cot import CotFields, bins_to_ids, build_target
-from lerobot_emma.refresh import reasoning_prefix
+from lerobot_emma.reasoning.cot import CotFields, bins_to_ids
+from lerobot_emma.reasoning.targets import build_target
 
 INDICES = [0, 3, 7, 12]
 ALL_MODES = ["every_step", "every_n_steps", "until_segment_end"]
@@ -290,7 +292,7 @@ def test_action_chunk_queue_executes_every_group_before_generating_again(
 
 
 def test_reasoning_prefix_cuts_before_the_low_level_tags(llama2_tokenizer_model):
-    from lerobot_emma.processor_emma import cached_tokenizer
+    from lerobot_emma.policy.processor_emma import cached_tokenizer
 
     tokenizer = cached_tokenizer(str(llama2_tokenizer_model))
     actions = ActionTokenizer(vocab_size=tokenizer.vocab_size)

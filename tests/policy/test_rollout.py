@@ -23,7 +23,7 @@ from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
 
-from lerobot_emma.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
 from lerobot_emma.reasoning.cot import ParsedReasoning
 
 

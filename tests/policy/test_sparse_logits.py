@@ -11,9 +11,9 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy
 from policy_fixtures import raw_batch, tiny_config, training_dataset
 
-from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.modeling import IGNORE_INDEX
-from lerobot_emma.processor_emma import (
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.processor_emma import (
     ACTION_MASK,
     ATTENTION_MASK,
     INPUT_IDS,

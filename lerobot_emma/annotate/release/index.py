@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from lerobot_emma.progress import progress
+from lerobot_emma.utils.progress import progress
 
 INDEX_VERSION = 2
 MIB = 1 << 20

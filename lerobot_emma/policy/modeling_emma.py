@@ -44,13 +44,13 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from lerobot_emma import schema
-from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
-from lerobot_emma.cpu_memory import keep_freed_memory
 from lerobot_emma.model.configuration import OpenVLAConfig
 from lerobot_emma.model.head_loss import HeadLoss, linear_cross_entropy
 from lerobot_emma.model.modeling import IGNORE_INDEX, OpenVLAModel
-from lerobot_emma.model_card import build_model_card
-from lerobot_emma.processor_emma import (
+from lerobot_emma.policy.configuration_emma import TINY_BACKBONE, EmmaConfig
+from lerobot_emma.policy.cpu_memory import keep_freed_memory
+from lerobot_emma.policy.model_card import build_model_card
+from lerobot_emma.policy.processor_emma import (
     ACTION_MASK,
     ATTENTION_MASK,
     INPUT_IDS,
@@ -61,10 +61,10 @@ from lerobot_emma.processor_emma import (
     cached_tokenizer,
     pixel_on_grid,
 )
+from lerobot_emma.policy.refresh import Reasoner, RowState, refresh_mode
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import ParsedReasoning
 from lerobot_emma.reasoning.gripper_conventions import transform_gripper
-from lerobot_emma.refresh import Reasoner, RowState, refresh_mode
 
 TINY_SEED = 0  # seed of the tiny backbone's private RNG
 # The Llama decoder's linear layers (only the LLM has modules of these names).

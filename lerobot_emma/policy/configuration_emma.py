@@ -14,9 +14,9 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_emma.model.configuration import TINY_PATCH_SIZES
 from lerobot_emma.model.eval_images import EVAL_IMAGE_TRANSFORMS
-from lerobot_emma.paths import shared_dir
 from lerobot_emma.reasoning.cot import LABEL_MASKS, Ablations
 from lerobot_emma.reasoning.gripper_conventions import GRIPPER_TRANSFORMS
+from lerobot_emma.utils.paths import shared_dir
 
 COT_FORMATS = ("emma_x", "ecot", "openvla")
 ACTION_STATISTICS = ("dataset", "checkpoint")
@@ -206,7 +206,7 @@ class EmmaConfig(PreTrainedConfig):
     # memory for compute. Same loss and gradients; `scripts/bench_checkpointing.py` measures both.
     gradient_checkpointing: bool = False
     # On CPU: keep freed memory in the process for reuse (glibc's `mallopt`, process-wide, set when the policy
-    # is built; `lerobot_emma.cpu_memory`). Every training step frees and reallocates the same large
+    # is built; `lerobot_emma.policy.cpu_memory`). Every training step frees and reallocates the same large
     # tensors; without it they come back as fresh pages the kernel must fault in and zero, every step. The
     # process then keeps its peak heap. False leaves the C allocator as it is.
     keep_freed_memory: bool = True

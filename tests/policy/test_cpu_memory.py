@@ -7,14 +7,14 @@ import sys
 
 import pytest
 
-from lerobot_emma.configuration_emma import EmmaConfig
-from lerobot_emma.cpu_memory import keep_freed_memory
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.cpu_memory import keep_freed_memory
 
 # Six steps' worth of the LM head's softmax chunks (8 x 16 MiB each), allocated and freed; the page faults
 # of the last three (glibc may still grow its heap by a chunk in the first steps).
 ROUNDS = """
 import resource, torch
-from lerobot_emma.cpu_memory import keep_freed_memory
+from lerobot_emma.policy.cpu_memory import keep_freed_memory
 assert keep_freed_memory()
 for round_ in range(6):
     if round_ == 3:
@@ -35,7 +35,7 @@ def test_reallocated_chunks_reuse_their_pages_once_freed_memory_is_kept():
 
 
 def test_the_policy_keeps_freed_memory_on_cpu_only_when_asked(monkeypatch):
-    from lerobot_emma import modeling_emma
+    from lerobot_emma.policy import modeling_emma
 
     calls = []
     monkeypatch.setattr(modeling_emma, "keep_freed_memory", lambda: calls.append(1) or True)

@@ -1,8 +1,8 @@
-"""Evaluate a released checkpoint zero-shot, as its authors run it, with `lerobot-eval`.
+"""`emma-eval-released`: a released checkpoint zero-shot, as its authors run it, with `lerobot-eval`.
 
-    python scripts/eval_released.py --checkpoint=declare-lab/Emma-X --preset=emma_x_release
-    python scripts/eval_released.py --checkpoint=openvla/openvla-7b --preset=openvla_release
-    python scripts/eval_released.py --checkpoint=openvla/openvla-7b-finetuned-libero-spatial \\
+    emma-eval-released --checkpoint=declare-lab/Emma-X --preset=emma_x_release
+    emma-eval-released --checkpoint=openvla/openvla-7b --preset=openvla_release
+    emma-eval-released --checkpoint=openvla/openvla-7b-finetuned-libero-spatial \\
         --preset=openvla_libero_release --suite=libero_spatial
 
 1. `emma-export-base --backbone=<checkpoint> --policy.preset=<preset>` writes a LeRobot checkpoint whose
@@ -71,19 +71,19 @@ def export(args: argparse.Namespace, base: Path) -> None:
     flags += [f"--policy.preset={args.preset}", f"--policy.device={args.device}", *args.policy_flag]
     if args.suite in LIBERO_SUITES and not any(f.startswith("--policy.unnorm_key") for f in args.policy_flag):
         flags.append(f"--policy.unnorm_key={args.suite}_no_noops")
-    run([sys.executable, "-m", "lerobot_emma.export_base", *flags])
+    run([sys.executable, "-m", "lerobot_emma.policy.export_base", *flags])
 
 
 def run(command: list[str]) -> None:
     print("+", " ".join(command), flush=True)
     result = subprocess.run(command, stdin=subprocess.DEVNULL, env={**os.environ})
     if result.returncode:
-        raise SystemExit(f"eval_released: the command above failed (exit {result.returncode})")
+        raise SystemExit(f"emma-eval-released: the command above failed (exit {result.returncode})")
 
 
 def evaluate(args: argparse.Namespace, base: Path, task: str, out: Path) -> dict:
     """One `lerobot-eval` run; its success per episode."""
-    command = [str(Path(sys.executable).with_name("lerobot-eval")), f"--policy.path={base}"]
+    command = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={base}"]  # lerobot-eval
     command += [f"--output_dir={out}", f"--eval.n_episodes={args.episodes}", "--eval.batch_size=1"]
     command += [f"--policy.device={args.device}", *args.eval_flag]
     if args.suite == "bridge":
@@ -113,9 +113,9 @@ def table(args: argparse.Namespace, results: list[dict]) -> str:
     return "\n".join([*lines, "", f"Published: {published['source']}."])
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="emma-eval-released", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--checkpoint", required=True, help="Hub id or folder in the HF OpenVLA layout")
     parser.add_argument(
@@ -128,7 +128,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="default outputs/eval_released/<checkpoint>-<suite>")
     parser.add_argument("--policy_flag", action="append", default=[], help="extra emma-export-base flag")
     parser.add_argument("--eval_flag", action="append", default=[], help="extra lerobot-eval flag")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     args.episodes = args.episodes or (24 if args.suite == "bridge" else 50)
     tasks = args.tasks or (BRIDGE_TASKS if args.suite == "bridge" else [str(i) for i in range(10)])
     out = args.out or Path("outputs/eval_released") / f"{Path(args.checkpoint).name}-{args.suite}"

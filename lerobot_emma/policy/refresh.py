@@ -29,23 +29,18 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from lerobot_emma.configuration_emma import EmmaConfig
 from lerobot_emma.model.generation import generate_action_ids, greedy_generate
 from lerobot_emma.model.modeling import OpenVLAModel
 from lerobot_emma.model.streams import Cut, Stream, advance, allowed_ids_bias, open_streams
+from lerobot_emma.policy.configuration_emma import EmmaConfig
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
-from lerobot_emma.reasoning.cot import (
-    ParsedReasoning,
-    action_prefix_ids,
-    action_start,
-    bins_to_ids,
-    parse_generated,
-    tag_start,
-)
+from lerobot_emma.reasoning.cot import ParsedReasoning, bins_to_ids
+from lerobot_emma.reasoning.parse import action_start, parse_generated, tag_start
+from lerobot_emma.reasoning.targets import action_prefix_ids
 
 ACTION_DIM = 7
 # `reuse_scope=high_level`: the tags that open the regenerated part; everything before the first is reused.
-# (`all_reasoning` reuses everything up to the first action id: `cot.action_start`.)
+# (`all_reasoning` reuses everything up to the first action id: `parse.action_start`.)
 REGENERATED_TAGS = {
     "emma_x": ("MOVEMENT", "POLICIES"),
     "ecot": ("MOVE REASONING", "GRIPPER POSITION", "ACTION"),

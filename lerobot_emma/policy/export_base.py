@@ -12,7 +12,7 @@ file), and the pre/post-processors.
 
 For a zero-shot evaluation of a released checkpoint, `--policy.preset=emma_x_release|openvla_release|
 openvla_libero_release` runs it as its authors do, its actions un-normalised with its own `norm_stats`
-(`--policy.action_statistics=checkpoint --policy.unnorm_key=...`); `scripts/eval_released.py` wraps it.
+(`--policy.action_statistics=checkpoint --policy.unnorm_key=...`); `emma-eval-released` wraps it.
 
 With `--dataset.*` the config gets the dataset's features and the processors its statistics. Without,
 they carry none, and `lerobot-train --policy.path` fills in the features and the (un)normaliser's
@@ -30,10 +30,10 @@ from pathlib import Path
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
-from lerobot_emma.cli import parse_config
-from lerobot_emma.configuration_emma import EmmaConfig
-from lerobot_emma.modeling_emma import EmmaPolicy
-from lerobot_emma.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.utils.cli import parse_config
 
 
 @dataclass

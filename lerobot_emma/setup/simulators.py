@@ -1,12 +1,17 @@
-"""`make sim-setup`: everything the simulators need on a CPU-only Debian machine, non-interactively.
+"""`emma-sim-setup` (`make sim-setup`): everything the simulators need on a CPU-only Debian machine,
+non-interactively.
 
 1. System packages (Vulkan loader, OSMesa, GLFW; Mesa's Vulkan driver for its dependencies), with apt.
 2. A newer software Vulkan (Mesa lavapipe from the `<codename>-backports` suite of the machine's own Debian
    source): SAPIEN needs `descriptorBindingPartiallyBound`, which bookworm's Mesa 22 lacks. The .debs are
    unpacked into `<sim-dir>/vulkan`, nothing is installed system-wide; an ICD file points the loader there.
-3. `mani-skill` (with sapien) from PyPI into this venv; the ManiSkill Bridge assets are checked, not copied.
-4. LIBERO (`scripts/setup_libero.py`) unless `--skip-libero`.
-5. `<sim-dir>/env.sh` (source it) and `<sim-dir>/env.mk` (the Makefile includes it) with the variables,
+3. `mani-skill` (with sapien) from PyPI into this venv.
+4. The ManiSkill Bridge assets (the WidowX and the Bridge scenes), used where they are, never copied: from
+   `--asset-dir`, else `$MS_ASSET_DIR`, else the shared folder's (`$EMMA_SHARED/data/
+   maniskill_bridge_assets`) when complete, else ManiSkill's default folder (`~/.maniskill`). An explicit
+   or default folder that lacks them is filled by ManiSkill's own downloader (needs the internet).
+5. LIBERO (`lerobot_emma.setup.libero`) unless `--skip-libero`.
+6. `<sim-dir>/env.sh` (source it) and `<sim-dir>/env.mk` (the Makefile includes it) with the variables,
    then a check that SAPIEN finds the renderer.
 
 Each step is skipped when already done, so re-running is cheap.
@@ -24,13 +29,15 @@ import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from system_packages import SetupError, apt_install, missing_packages, run
+from lerobot_emma.setup.system_packages import SetupError, apt_install, missing_packages, run
+from lerobot_emma.utils.paths import shared_dir
 
-ROOT = Path(__file__).resolve().parent.parent
 SYSTEM_PACKAGES = ["libvulkan1", "mesa-vulkan-drivers", "vulkan-tools", "libosmesa6", "libglfw3"]
 BACKPORT_PACKAGES = ["mesa-vulkan-drivers", "libdrm2", "libdrm-amdgpu1"]
 MANISKILL = "mani-skill==3.0.1"
 ASSET_CHECKS = ["data/robots/widowx/wx250s.urdf", "data/tasks/bridge_v2_real2sim_dataset/custom"]
+# ManiSkill's asset ids of those two folders (`mani_skill.utils.assets.data.DATA_SOURCES`)
+ASSET_IDS = ["widowx250s", "bridge_v2_real2sim"]
 LIB_DIR = "usr/lib/x86_64-linux-gnu"
 
 
@@ -134,16 +141,44 @@ def install_maniskill() -> None:
     run([sys.executable, "-m", "pip", "install", "--quiet", MANISKILL])
 
 
-def check_assets(asset_dir: Path) -> None:
-    """Warn (not fail: the renderer and LIBERO are still worth setting up) when the assets are incomplete;
-    the simulator tests then skip and the env names the missing folder."""
-    missing = [c for c in ASSET_CHECKS if not (asset_dir / c).exists()]
+def missing_assets(asset_dir: Path) -> list[str]:
+    return [c for c in ASSET_CHECKS if not (asset_dir / c).exists()]
+
+
+def choose_asset_dir(flag: Path | None) -> Path:
+    """The folder named by `--asset-dir` or `$MS_ASSET_DIR`; else the shared folder's when it is
+    complete (it is read-only: never downloaded into); else ManiSkill's default."""
+    named = flag or (Path(os.environ["MS_ASSET_DIR"]) if os.environ.get("MS_ASSET_DIR") else None)
+    if named is not None:
+        return named.expanduser().resolve()
+    shared = shared_dir() / "data" / "maniskill_bridge_assets"
+    if shared.is_dir() and not missing_assets(shared):
+        return shared.resolve()
+    return Path("~/.maniskill").expanduser()
+
+
+def download_assets(asset_dir: Path) -> None:
+    """ManiSkill's own downloader, non-interactive, into `asset_dir/data` (what ManiSkill reads there)."""
+    env = {**os.environ, "MS_ASSET_DIR": str(asset_dir)}
+    for uid in ASSET_IDS:
+        step(f"ManiSkill assets: downloading {uid} into {asset_dir} (ManiSkill's downloader)")
+        try:
+            run([sys.executable, "-m", "mani_skill.utils.download_asset", uid, "-y"], env=env)
+        except SetupError as error:
+            raise SetupError(
+                f"{error}\nno ManiSkill Bridge assets in {asset_dir} and the download failed: give a folder "
+                "that holds data/robots/widowx with --asset-dir (or MS_ASSET_DIR)"
+            ) from None
+
+
+def ensure_assets(asset_dir: Path) -> None:
+    """The Bridge assets in `asset_dir`, downloaded when any is missing; fails if they still are."""
+    missing = missing_assets(asset_dir)
     if missing:
-        step(
-            f"warning: ManiSkill Bridge assets incomplete in {asset_dir} (missing {', '.join(missing)}); "
-            "run `make sim-setup MS_ASSET_DIR=<folder that contains data/robots/widowx>`"
-        )
-        return
+        step(f"ManiSkill assets: {asset_dir} lacks {', '.join(missing)}")
+        download_assets(asset_dir)
+        if missing := missing_assets(asset_dir):
+            raise SetupError(f"after the download {asset_dir} still lacks {', '.join(missing)}")
     step(f"ManiSkill assets: {asset_dir}")
 
 
@@ -158,9 +193,10 @@ def check_renderer(env: dict[str, str]) -> None:
 
 
 def setup_libero(sim_dir: Path) -> dict[str, str]:
-    """`scripts/setup_libero.py` (its progress shown as it goes); returns the variables it wrote."""
+    """`lerobot_emma.setup.libero` in a child process (it installs packages, then imports them fresh), its
+    progress shown as it goes; returns the variables it wrote."""
     env_file = sim_dir / "libero.env"
-    cmd = [sys.executable, str(ROOT / "scripts" / "setup_libero.py"), f"--config-dir={sim_dir / 'libero'}",
+    cmd = [sys.executable, "-m", "lerobot_emma.setup.libero", f"--config-dir={sim_dir / 'libero'}",
            f"--env-file={env_file}"]  # fmt: skip
     if subprocess.run(cmd).returncode != 0:
         raise SetupError("LIBERO setup failed (its error is above); --skip-libero leaves LIBERO out")
@@ -184,13 +220,19 @@ def write_env_files(sim_dir: Path, env: dict[str, str]) -> None:
     step(f"wrote {sim_dir / 'env.sh'} and {sim_dir / 'env.mk'}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sim-dir", type=Path, default=ROOT / ".sim", help="where everything is written")
-    parser.add_argument("--asset-dir", type=Path, required=True, help="folder containing ManiSkill's data/")
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="emma-sim-setup", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--sim-dir", type=Path, default=Path(".sim"), help="where everything is written")
+    parser.add_argument(
+        "--asset-dir",
+        type=Path,
+        help="folder containing ManiSkill's data/ (default: $MS_ASSET_DIR, the shared one, ~/.maniskill)",
+    )
     parser.add_argument("--skip-apt", action="store_true", help="do not install system packages")
     parser.add_argument("--skip-libero", action="store_true", help="do not install LIBERO")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     sim_dir = args.sim_dir.resolve()
     sim_dir.mkdir(parents=True, exist_ok=True)
     try:
@@ -198,12 +240,13 @@ def main() -> None:
             install_system_packages()
         prefix = fetch_backports(sim_dir)
         install_maniskill()
-        check_assets(args.asset_dir.resolve())
+        asset_dir = choose_asset_dir(args.asset_dir)
+        ensure_assets(asset_dir)
         env = {
             "VK_ICD_FILENAMES": str(write_icd(prefix)),
             "LD_LIBRARY_PATH": str(prefix / LIB_DIR),
             "VK_LOADER_LAYERS_DISABLE": "~implicit~",
-            "MS_ASSET_DIR": str(args.asset_dir.resolve()),
+            "MS_ASSET_DIR": str(asset_dir),
         }
         check_renderer(env)
         if not args.skip_libero:
@@ -211,7 +254,7 @@ def main() -> None:
         write_env_files(sim_dir, env)
     except SetupError as error:
         sys.exit(f"[sim-setup] error: {error}")
-    step("done: `source .sim/env.sh` before running lerobot-eval by hand; make targets include it.")
+    step(f"done: `source {sim_dir / 'env.sh'}` before running lerobot-eval by hand; make targets include it.")
 
 
 if __name__ == "__main__":

@@ -38,25 +38,24 @@ from lerobot.processor import (
 )
 
 from lerobot_emma import schema
-from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.configuration import OpenVLAConfig, tiny_config
 from lerobot_emma.model.eval_images import eval_image
 from lerobot_emma.model.image_processing import preprocess_images, to_uint8_hwc
 from lerobot_emma.model.loading import checkpoint_file
 from lerobot_emma.model.modeling import IGNORE_INDEX
 from lerobot_emma.model.tokenization import load_llama2_tokenizer
+from lerobot_emma.policy.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import (
     EMMA_GRID,
     Ablations,
     CotFields,
-    build_target,
-    gripper_positions,
     ids_to_bins,
     parse_policy_bins,
     prompt_in_loss,
 )
 from lerobot_emma.reasoning.normalization import BoundsQ99
+from lerobot_emma.reasoning.parse import gripper_positions
 from lerobot_emma.reasoning.prompts import (
     ecot_prompt,
     emma_x_prompt_ids,
@@ -64,6 +63,7 @@ from lerobot_emma.reasoning.prompts import (
     openvla_prompt_ids,
     pure_prompt,
 )
+from lerobot_emma.reasoning.targets import build_target
 
 RELEASE_FRAME = 256  # the release's detector finds the gripper in 256 x 256 frames ...
 NOT_FOUND = (-1, -1)  # ... and returns this pixel when it does not find it

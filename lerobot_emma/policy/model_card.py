@@ -17,8 +17,8 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import _build_card_context
 
-from lerobot_emma.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.model.loading import REPO_ID
+from lerobot_emma.policy.configuration_emma import TINY_BACKBONE, EmmaConfig
 
 EMMA_X_PAPER = "https://arxiv.org/abs/2412.11974"
 OPENVLA_PAPER = "https://arxiv.org/abs/2406.09246"

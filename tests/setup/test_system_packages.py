@@ -1,14 +1,8 @@
-"""`scripts/system_packages.py`: which Debian packages bring the FFmpeg that torchcodec's builds load."""
-
-import importlib.util
-from pathlib import Path
+"""`lerobot_emma.setup.system_packages`: the Debian packages that bring the FFmpeg torchcodec loads."""
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "system_packages.py"
-spec = importlib.util.spec_from_file_location("system_packages", SCRIPT)
-system_packages = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(system_packages)
+from lerobot_emma.setup import system_packages
 
 LDD = """\tlinux-vdso.so.1 (0x00007ffd)
 \tlibtorch.so => not found

@@ -4,7 +4,7 @@ import io
 
 from tqdm.auto import tqdm
 
-from lerobot_emma.progress import LineProgress, progress
+from lerobot_emma.utils.progress import LineProgress, progress
 
 
 class Terminal(io.StringIO):

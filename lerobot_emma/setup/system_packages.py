@@ -1,6 +1,6 @@
 """System libraries the Python packages load at run time, installed with apt (non-interactive, idempotent).
 
-    python scripts/system_packages.py torchcodec     # `make install` runs it
+    python -m lerobot_emma.setup.system_packages torchcodec     # `make install` runs it
 
 `torchcodec` (LeRobot's default video decoder) ships one build per FFmpeg major version and loads
 whichever finds FFmpeg's shared libraries; a fresh Debian has none, so LeRobot prints torchcodec's
@@ -9,7 +9,7 @@ torchcodec links against (its `libtorchcodec_core<N>.so`) and the machine's own 
 (bookworm: FFmpeg 5.1), installs those library packages, and checks that torchcodec loads. Without root
 or sudo it says what to run and leaves LeRobot on pyav.
 
-`scripts/sim_setup.py` uses the same apt helpers for the simulators' packages.
+`emma-sim-setup` (`lerobot_emma.setup.simulators`) uses the same apt helpers for the simulators' packages.
 """
 
 from __future__ import annotations

@@ -1,0 +1,126 @@
+"""Stage 6: the report, the docs/benchmarks.md table with the diagnoses beside it, and the bar chart."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import sys
+import textwrap
+from pathlib import Path
+
+from lerobot_emma.study.common import SEGMENT_SOURCES, layouts_label
+from lerobot_emma.study.variants import INFERENCE_VARIANTS
+from lerobot_emma.utils.report import machine
+
+
+def table(args: argparse.Namespace, rows: list[dict], layout_sets: dict[str, list[int]]) -> str:
+    """The docs/benchmarks.md section."""
+    sets = ", ".join(f"{name} {layouts_label(ids)}" for name, ids in layout_sets.items())
+    layers = (
+        f" with {args.tiny_layers} decoder layers and {args.tiny_patch_size}-px patches"
+        if args.backbone == "tiny"
+        else ""
+    )
+    lines = [
+        "## Closed-loop study in the Bridge sim (`emma-sim-study`)",
+        "",
+        f"- date: {dt.date.today()}; machine: {machine(args.device)}",
+        f"- command: `emma-sim-study {' '.join(sys.argv[1:])}`",
+        f"- task `{args.task}`; layouts: {sets}; {args.demos_per_layout} demos per training layout "
+        "(no-op frames dropped, the rest replayed without the waits; DART noise std "
+        f"{args.action_noise} m on the repeats; the repeats start up to {args.start_offset} m and "
+        f"{args.start_yaw} rad off the home pose), PNG frames; segments from "
+        f"{SEGMENT_SOURCES[args.segments]}; actions scaled by {args.action_normalization}",
+        f"- training: `lerobot-train`, backbone `{args.backbone}`{layers} ({args.dtype}, lora_rank "
+        f"{args.lora_rank}), {args.steps} steps of batch {args.batch_size}, lr {args.lr} cosine to 1e-5 "
+        "after "
+        f"{args.warmup_steps} warm-up steps, action-input noise {args.action_input_noise_bins} bins, "
+        f"{f'token losses focal-weighted (gamma {args.focal_gamma}), ' if args.focal_gamma else ''}seed "
+        f"{args.seed}; eval: `lerobot-eval --env.type=simpler_bridge`, batch {args.eval_batch_size}, one "
+        "episode per layout (seed = layout)",
+        "",
+        "| variant | layouts | success | action-token accuracy, teacher-forced | greedy actions exact | "
+        "generations parsed | training | eval s/episode |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        wins, n = sum(row["successes"].values()), len(row["successes"])
+        accuracy = f"{row['action_accuracy']:.1%}" if "action_accuracy" in row else "-"
+        greedy = f"{row['greedy_exact']:.1%}" if "greedy_exact" in row else "-"
+        parse = f"{row['parse_rate']:.0%}" if row.get("parse_rate") is not None else "-"
+        train = f"{row['train_s'] / 60:.1f} min" if "train_s" in row else "-"
+        eval_s = f"{row['s_per_episode']:.1f}" if "s_per_episode" in row else "-"
+        lines.append(
+            f"| {row['variant']} | {row['layouts']} | {wins}/{n} ({wins / n:.0%}) | {accuracy} | {greedy} | "
+            f"{parse} | {train} | {eval_s} |"
+        )
+    failed = {
+        row["variant"]: [k for k, ok in row["successes"].items() if not ok]
+        for row in rows
+        if row["layouts"] == "train"
+    }
+    misses = {
+        row["variant"]: [row["first_miss"][k] for k in sorted(row["first_miss"], key=int)]
+        for row in rows
+        if row["layouts"] == "train" and "first_miss" in row
+    }
+    margins = {
+        row["variant"]: sorted(row["first_frame_p"].values())
+        for row in rows
+        if row["layouts"] == "train" and "first_frame_p" in row
+    }
+    reused = {row["variant"]: row["weights"] for row in rows if "weights" in row}
+    if reused:
+        lines += [
+            "",
+            "Evaluated on another variant's weights (inference settings only, so no training or open-loop "
+            "columns): "
+            + "; ".join(
+                f"{v}: {w}'s checkpoint with {' '.join(INFERENCE_VARIANTS[v][1])}" for v, w in reused.items()
+            ),
+        ]
+    lines += [
+        "",
+        "Failed training layouts: " + "; ".join(f"{v}: {ids or 'none'}" for v, ids in failed.items()),
+        "",
+        "Greedy actions (training frames, prompt only, as in closed loop): the first frame of each training "
+        "episode whose action is not the demonstration's (None: every frame exact): "
+        + "; ".join(f"{v}: {frames}" for v, frames in misses.items()),
+    ]
+    if margins:
+        lines += [
+            "",
+            "First frames, teacher-forced: the probability of each training episode's least likely target "
+            "token (the arm starts at the same pose in every layout, so the objects alone decide it; below "
+            "0.5 another token may win): "
+            + "; ".join(
+                f"{v}: min {p[0]:.2f}, median {p[len(p) // 2]:.2f}, {sum(x < 0.5 for x in p)} of {len(p)} "
+                "below 0.5"
+                for v, p in margins.items()
+            ),
+        ]
+    return "\n".join(lines)
+
+
+def chart(rows: list[dict], path: Path) -> None:
+    """Bar chart of the success rates, one bar per variant and layout set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [f"{textwrap.fill(r['variant'], 16)}\n({r['layouts']})" for r in rows]
+    rates = [100 * sum(r["successes"].values()) / len(r["successes"]) for r in rows]
+    colours = ["#999999" if "expert" in r["variant"] else "#3b75af" for r in rows]
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
+    bars = ax.bar(range(len(rows)), rates, color=colours)
+    for bar, rate in zip(bars, rates, strict=True):
+        ax.text(bar.get_x() + bar.get_width() / 2, rate + 1, f"{rate:.0f}%", ha="center", fontsize=9)
+    ax.set_xticks(range(len(rows)), labels, fontsize=8)
+    ax.set_ylim(0, 110)
+    ax.set_ylabel("closed-loop success (%)")
+    ax.set_title("lerobot-eval, simpler_bridge (grey: scripted-expert references)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

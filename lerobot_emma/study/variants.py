@@ -1,0 +1,56 @@
+"""The study's variants: what `lerobot-train` trains (their policy flags) and the inference-only rows that
+evaluate a trained variant's checkpoint with other `lerobot-eval` flags."""
+
+from __future__ import annotations
+
+import argparse
+
+# variant -> its lerobot-train policy flags
+VARIANTS = {
+    "openvla": ["--policy.cot_format=openvla"],
+    "emma_x": ["--policy.cot_format=emma_x"],
+}
+# inference-time variants: the trained variant whose checkpoint they evaluate, and their lerobot-eval flags
+INFERENCE_VARIANTS = {
+    "emma_x background": (
+        "emma_x",
+        [
+            "--policy.reasoning_refresh=background",
+            "--policy.background_tokens_per_step=8",
+            "--policy.background_first_step=generate",
+        ],
+    ),
+    "emma_x every 5 steps (high level)": ("emma_x", ["--policy.reasoning_refresh=every_n_steps"]),
+    "emma_x every 5 steps (all reasoning)": (
+        "emma_x",
+        ["--policy.reasoning_refresh=every_n_steps", "--policy.reuse_scope=all_reasoning"],
+    ),
+}
+# ECoT (Zawalski et al. 2024), the paper's main comparison; its MOVE REASONING is the heuristic annotator's
+ECOT = {"ecot": ["--policy.cot_format=ecot"]}
+ABLATIONS = {
+    "emma_x w/o motion plan": ["--policy.cot_format=emma_x", "--policy.without_motion_plan=true"],
+    "emma_x w/o look-ahead gripper": [
+        "--policy.cot_format=emma_x",
+        "--policy.without_lookahead_gripper=true",
+    ],
+    "emma_x w/o grounded reasoning": [
+        "--policy.cot_format=emma_x",
+        "--policy.without_grounded_reasoning=true",
+    ],
+}
+
+
+def select(args: argparse.Namespace) -> tuple[dict[str, list[str]], dict[str, tuple[str, list[str]]]]:
+    """The trained and the inference-only variants that `--ecot`, `--ablations`, `--refresh-variants` and
+    `--variants` ask for; an unknown name in `--variants` stops with the choices."""
+    variants = {**VARIANTS, **(ECOT if args.ecot else {}), **(ABLATIONS if args.ablations else {})}
+    inference = dict(INFERENCE_VARIANTS if args.refresh_variants or args.variants else {})
+    if args.variants:
+        wanted = [v.strip() for v in args.variants.split(",")]
+        unknown = [v for v in wanted if v not in variants and v not in inference]
+        if unknown:
+            raise SystemExit(f"unknown variants {unknown}; choose from {[*variants, *inference]}")
+        inference = {v: inference[v] for v in wanted if v in inference}
+        variants = {v: variants[v] for v in wanted if v in variants}
+    return variants, inference
