@@ -4,11 +4,11 @@ name; `tests/` is on `sys.path` because of `tests/conftest.py`)."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
+import tempfile
 from pathlib import Path
 
 import torch
+from forkserver import fork_server
 from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.utils.collate import lerobot_collate_fn
@@ -46,16 +46,18 @@ def raw_batch(dataset: LeRobotDataset, indices: list[int]) -> dict:
 
 
 def run_module(module: str, args: list[str], shared_dir: Path, cwd: Path) -> str:
-    """`python -m module *args` offline with the shared data (what a console script runs); the log.
+    """`python -m module *args` offline with the shared data (what a console script runs), in a process of
+    its own forked from a warm interpreter (`forkserver`); the log.
 
     Fails the test with the log's tail when the command fails.
     """
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "EMMA_SHARED": str(shared_dir)}
-    command = [sys.executable, "-m", module, *args]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=cwd, env=env)
-    log = result.stdout + result.stderr
-    assert result.returncode == 0, log[-3000:]
-    return log
+    log = Path(tempfile.mkstemp(prefix="run_module_", suffix=".log", dir=cwd)[1])
+    code = fork_server(env).run(module, args, cwd, env, log, timeout=600)
+    text = log.read_text(errors="replace")
+    log.unlink()
+    assert code == 0, text[-3000:]
+    return text
 
 
 def write_released_checkpoint(folder: Path, tokenizer: Path, norm_stats: dict) -> Path:

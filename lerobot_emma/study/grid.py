@@ -32,8 +32,9 @@ class PolicyGrid:
         from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
         from lerobot.utils.feature_utils import dataset_to_policy_features
 
-        from lerobot_emma.policy import processor_emma as emma
+        from lerobot_emma.policy import action_steps as emma
         from lerobot_emma.policy.configuration_emma import EmmaConfig
+        from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
         from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 
         meta = LeRobotDataset(REPO_ID, root=root).meta
@@ -46,7 +47,7 @@ class PolicyGrid:
             normalization_mapping=mapping,
         )
         config.output_features = {"action": dataset_to_policy_features(meta.features)["action"]}
-        pre, post = emma.make_emma_pre_post_processors(config, dataset_stats=meta.stats)
+        pre, post = make_emma_pre_post_processors(config, dataset_stats=meta.stats)
         model_side = (emma.EmmaStashGripperStep, NormalizerProcessorStep, emma.EmmaClampActionStep)
         env_side = (emma.EmmaStashGripperStep, UnnormalizerProcessorStep, emma.EmmaGripperPassthroughStep)
         return cls(

@@ -17,6 +17,7 @@ from policy_fixtures import raw_batch, tiny_config
 from lerobot_emma import schema
 from lerobot_emma.model import tiny_config as backbone_tiny_config
 from lerobot_emma.model.modeling import IGNORE_INDEX
+from lerobot_emma.policy.action_steps import RAW_GRIPPER, EmmaClampActionStep, EmmaStashGripperStep
 from lerobot_emma.policy.configuration_emma import EmmaConfig
 from lerobot_emma.policy.processor_emma import (
     ACTION_MASK,
@@ -25,11 +26,8 @@ from lerobot_emma.policy.processor_emma import (
     LABELS,
     PIXEL_VALUES,
     PROMPT_LENGTH,
-    RAW_GRIPPER,
     UNKNOWN_ON_GRID,
-    EmmaClampActionStep,
     EmmaPackInputsStep,
-    EmmaStashGripperStep,
     backbone_config,
     make_emma_pre_post_processors,
     pixel_on_grid,
