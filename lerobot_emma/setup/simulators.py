@@ -206,8 +206,8 @@ def setup_libero(sim_dir: Path) -> dict[str, str]:
 
 def write_env_files(sim_dir: Path, env: dict[str, str]) -> None:
     """`env.sh` for shells, `env.mk` for make; LD_LIBRARY_PATH keeps whatever the caller had after ours."""
-    sh = ["# Written by `make sim-setup`: source it before running the simulators by hand."]
-    mk = ["# Written by `make sim-setup`; included by the Makefile."]
+    sh = ["# Written by `emma-sim-setup` (`make sim-setup`): source it to run the simulators by hand."]
+    mk = ["# Written by `emma-sim-setup` (`make sim-setup`); included by the Makefile."]
     for key, value in env.items():
         if key == "LD_LIBRARY_PATH":
             sh.append(f'export {key}="{value}${{{key}:+:${key}}}"')

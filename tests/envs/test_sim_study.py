@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -55,9 +56,12 @@ def _run(command: list[str], cwd: Path, env: dict[str, str], timeout: int = 900)
 
 
 def _wheel(out: Path) -> Path:
-    """The wheel of this checkout (offline: this environment's setuptools builds it)."""
+    """The wheel of this working tree, built from a copy of it (so no stale `build/` joins it), offline:
+    this environment's setuptools builds it."""
+    ignore = shutil.ignore_patterns(".*", "build", "outputs", "*.egg-info", "__pycache__")
+    source = shutil.copytree(REPO, out / "source", ignore=ignore)
     command = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(out)]
-    _run([*command, str(REPO)], REPO, dict(os.environ))
+    _run([*command, str(source)], out, dict(os.environ))
     [wheel] = out.glob("lerobot_policy_emma-*.whl")
     return wheel
 
