@@ -64,7 +64,8 @@ format: install
 	$(VENV)/bin/ruff format .
 
 # The suite on TEST_WORKERS processes (pytest-xdist), one torch thread each so that they do not fight over
-# the cores; `long` end-to-end tests (the installed wheel's sim setup and study) are `make test-long`'s.
+# the cores; the `long` end-to-end tests (the installed wheel's sim setup and study, the sharded builds
+# killed mid-task and run as Slurm arrays) are `make test-long`'s.
 TEST_WORKERS ?= 2
 test: lint
 	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not long"

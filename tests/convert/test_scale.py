@@ -74,6 +74,7 @@ def _killed_mid_task(process: subprocess.Popen, root: Path) -> tuple[list[str], 
     return done, midway
 
 
+@pytest.mark.long  # a whole sharded build killed and rerun: about a minute, so `make test-long`'s
 def test_a_worker_killed_mid_task_is_finished_by_rerunning_the_same_command(
     bridge_rlds_sample: Path, tmp_path: Path, single_process: Path
 ):
@@ -173,6 +174,7 @@ def _jobs(record: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(record.glob("job-*.json"))]
 
 
+@pytest.mark.long  # every array task a fresh process, one after another: `make test-long`'s
 def test_slurm_executor_submits_dependent_job_arrays(
     bridge_rlds_sample: Path, tmp_path: Path, single_process: Path, fake_slurm: Path, capsys
 ):
