@@ -42,7 +42,8 @@ record-expert: install
 		--dataset.overwrite=true
 
 # The closed-loop study: expert demos -> lerobot-train (emma_x, openvla) -> lerobot-eval; docs/benchmarks.md.
-# SIM_STUDY_FLAGS adds flags, e.g. SIM_STUDY_FLAGS=--ablations (see emma-sim-study --help).
+# SIM_STUDY_FLAGS adds flags, e.g. SIM_STUDY_FLAGS="--seeds 1000,2000,3000 --ablations" (emma-sim-study --help);
+# each (variant, seed) writes its result cell under docs/results/ (commit them).
 sim-study: install
 	$(VENV)/bin/emma-sim-study --record $(SIM_STUDY_FLAGS)
 

@@ -18,17 +18,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from lerobot_emma import study as stages
-from lerobot_emma.study.common import SEGMENT_SOURCES, Study, layouts
+from lerobot_emma.study.common import SEGMENT_SOURCES, Study, layouts, seeds
 from lerobot_emma.study.evaluate import evaluate
 from lerobot_emma.study.open_loop import open_loop
 from lerobot_emma.study.record import record
 from lerobot_emma.study.references import references
 from lerobot_emma.study.report import chart, table
+from lerobot_emma.study.results import pooled, read_cells, setting_id, write_cell
 from lerobot_emma.study.train import train
-from lerobot_emma.study.variants import VARIANTS, select
+from lerobot_emma.study.variants import VARIANTS, select, study_order
 from lerobot_emma.utils.report import publish
 
 STAGES = stages.__doc__
@@ -89,7 +91,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="--policy.focal_gamma: token losses weighted by (1 - p) ** gamma (0 = plain cross-entropy)",
     )
     add("--num-workers", type=int, default=0, help="lerobot-train data workers (0: 2-core machines)")
-    add("--seed", type=int, default=1000)
+    add(
+        "--seeds",
+        default="1000",
+        help="training seeds, e.g. 1000,2000,3000: each (variant, seed) trains, is evaluated and writes its "
+        "result cell (the demos are the same for all)",
+    )
     add("--backbone", default="tiny", help="tiny, or a checkpoint such as openvla/openvla-7b")
     add("--tiny-layers", type=int, default=8, help="decoder layers of the tiny backbone (ignored otherwise)")
     add(
@@ -110,6 +117,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "clips the expert's fastest moves (see the diagnosis in docs/benchmarks.md)",
     )
     add("--eval-batch-size", type=int, default=8, help="lerobot-eval --eval.batch_size")
+    add(
+        "--eval-workers",
+        type=int,
+        default=1,
+        help="lerobot-eval processes at once, each on a share of the layouts",
+    )
+    add(
+        "--eval-device",
+        default="",
+        help="lerobot-eval --policy.device (default: --device), e.g. cpu beside a GPU",
+    )
     add("--episode-length", type=int, default=0, help="eval step limit; 0 = the task's (60)")
     add("--max-new-tokens", type=int, default=0, help="eval generation budget; 0 = the policy's (512)")
     add("--record", action="store_true", help="write the table to <docs>/benchmarks.md and the chart PNG")
@@ -126,35 +144,55 @@ def main(argv: list[str] | None = None) -> int:
     except SimSetupError as error:
         print(f"emma-sim-study: {error}", file=sys.stderr)
         return 1
-    study = Study(args)
-    variants, inference = select(args)
     train_ids, held_out = layouts(args.train_layouts), layouts(args.eval_layouts)
     layout_sets = {"train": train_ids, **({"held-out": held_out} if held_out else {})}
-
-    record(study)
+    results = (args.docs if args.record else Path(args.out)) / "results" / setting_id(args)
     rows = []
-    for set_name, ids in layout_sets.items():
-        for name, successes in references(study, ids).items():
-            rows.append({"variant": name, "layouts": set_name, "successes": successes})
-    for variant, flags in variants.items():
-        train_s = train(study, variant, flags)
-        loop = open_loop(study, variant)
-        for set_name, ids in layout_sets.items():
-            result = evaluate(study, variant, ids)
-            rows.append({"variant": variant, "layouts": set_name, "train_s": train_s, **loop, **result})
-    for variant, (weights, flags) in inference.items():
-        train(study, weights, VARIANTS[weights])  # kept when it exists
-        for set_name, ids in layout_sets.items():
-            result = evaluate(study, variant, ids, weights, flags)
-            rows.append({"variant": variant, "layouts": set_name, "weights": weights, **result})
-    summary = {"args": vars(args), "rows": rows}
-    (study.out / "study.json").write_text(json.dumps(summary, indent=2, default=str))
-    publish(table(args, rows, layout_sets), "sim_study", record=args.record, doc=args.docs / "benchmarks.md")
+    for cell in cells(args, layout_sets):  # each written as soon as it is measured
+        write_cell(results, cell, args)
+        rows += cell["rows"]
+    (Path(args.out) / "study.json").write_text(
+        json.dumps({"args": vars(args), "rows": rows}, indent=2, default=str)
+    )
+    kept = sorted(read_cells(results, args), key=study_order)  # this run's and earlier ones' alike
+    print(f"{len(kept)} result cells in {results}")
+    section = table(args, [row for cell in kept for row in cell["rows"]], layout_sets, pooled(kept))
+    publish(section, f"sim_study_{setting_id(args)}", record=args.record, doc=args.docs / "benchmarks.md")
     if args.record:
-        image = args.docs / "img" / "sim_study.png"
-        chart(rows, image)
+        image = args.docs / "img" / f"sim_study_{setting_id(args)}.png"
+        chart(pooled(kept), image)
         print(f"chart: {image}")
     return 0
+
+
+def cells(args: argparse.Namespace, layout_sets: dict[str, list[int]]) -> Iterator[dict]:
+    """The study's cells in the order they are measured: the references (seed None: no training), then
+    per training seed every trained variant and every inference-only one; each with a row per layout set."""
+    variants, inference = select(args)
+    train_seeds = seeds(args.seeds)
+    first = Study(args, train_seeds[0])  # the demos and the references are the same for every seed
+    record(first)
+    found = {set_name: references(first, ids) for set_name, ids in layout_sets.items()}
+    for name in next(iter(found.values())):
+        rows = [{"variant": name, "layouts": s, "successes": by_name[name]} for s, by_name in found.items()]
+        yield {"variant": name, "seed": None, "rows": rows}
+    for seed in train_seeds:
+        study = Study(args, seed)
+        for variant, flags in variants.items():
+            fields = {"variant": variant, "seed": seed, "train_s": train(study, variant, flags)}
+            fields |= open_loop(study, variant)
+            rows = [
+                {**fields, "layouts": s, **evaluate(study, variant, ids)} for s, ids in layout_sets.items()
+            ]
+            yield {"variant": variant, "seed": seed, "rows": rows}
+        for variant, (weights, flags) in inference.items():
+            train(study, weights, VARIANTS[weights])  # kept when it exists
+            fields = {"variant": variant, "seed": seed, "weights": weights}
+            rows = [
+                {**fields, "layouts": s, **evaluate(study, variant, ids, weights, flags)}
+                for s, ids in layout_sets.items()
+            ]
+            yield {"variant": variant, "seed": seed, "rows": rows}
 
 
 if __name__ == "__main__":

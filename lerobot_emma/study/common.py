@@ -22,9 +22,12 @@ CONSOLE_SCRIPTS = {
 
 @dataclass
 class Study:
-    """One study: its flags and the folder every stage writes under (`--out`)."""
+    """One study at one training seed: its flags, the folder every stage writes under (`--out`: the demos
+    and the references, shared by all seeds) and the seed's own folder (`<out>/seed<seed>`: its training,
+    open loop and evaluations)."""
 
     args: argparse.Namespace
+    train_seed: int
 
     @property
     def out(self) -> Path:
@@ -35,13 +38,17 @@ class Study:
         return self.out / "demos"
 
     @property
-    def seeds(self) -> list[int]:
-        """Layout l's k-th demo has seed l + 24 k (lerobot-eval's seed l picks layout l % 24)."""
+    def run_dir(self) -> Path:
+        return self.out / f"seed{self.train_seed}"
+
+    @property
+    def demo_seeds(self) -> list[int]:
+        """Layout l's k-th demo has env seed l + 24 k (lerobot-eval's seed l picks layout l % 24)."""
         train = layouts(self.args.train_layouts)
         return [layout + 24 * k for k in range(self.args.demos_per_layout) for layout in train]
 
     def checkpoint(self, variant: str) -> Path:
-        return self.out / "train" / slug(variant) / "checkpoints" / "last" / "pretrained_model"
+        return self.run_dir / "train" / slug(variant) / "checkpoints" / "last" / "pretrained_model"
 
     def command(self, name: str) -> list[str]:
         """A console script (`lerobot-train`, `lerobot-eval`, `emma-record-expert`) as this interpreter
@@ -59,6 +66,14 @@ class Study:
             tail = log.read_text()[-3000:]
             raise SystemExit(f"emma-sim-study: `{' '.join(command[:3])} ...` failed (log: {log}):\n{tail}")
         return time.perf_counter() - started
+
+
+def seeds(spec: str) -> list[int]:
+    """'1000,2000' -> [1000, 2000]: the training seeds, in the order given, each once."""
+    values = [int(part) for part in spec.split(",") if part.strip()]
+    if not values:
+        raise SystemExit("--seeds needs at least one seed, e.g. --seeds 1000,2000,3000")
+    return list(dict.fromkeys(values))
 
 
 def normalization_mapping(action_mode: str) -> dict[str, str]:

@@ -23,7 +23,7 @@ from lerobot_emma.utils.progress import progress
 
 def open_loop(study: Study, variant: str) -> dict:
     """The variant's open-loop numbers, cached under `<out>/open_loop/`."""
-    cached = study.out / "open_loop" / f"{slug(variant)}.json"
+    cached = study.run_dir / "open_loop" / f"{slug(variant)}.json"
     if cached.exists():
         return json.loads(cached.read_text())
     from lerobot.datasets import LeRobotDataset

@@ -29,7 +29,7 @@ def record(study: Study) -> None:
     on_grid = study.args.replay_actions == "grid"
     first = study.out / "demos_expert" if on_grid else study.demos
     if not (first / "meta" / "info.json").exists():
-        print(f"[demos] recording {len(study.seeds)} expert demos -> {first}")
+        print(f"[demos] recording {len(study.demo_seeds)} expert demos -> {first}")
         command = [*study.command("emma-record-expert"), *record_flags(study, first)]
         study.run(command, study.out / "logs" / "record.log")
     if not on_grid:
@@ -50,7 +50,7 @@ def record_flags(study: Study, root: Path) -> list[str]:
     a = study.args
     return [
         f"--tasks=[{a.task}]",
-        f"--seeds=[{','.join(map(str, study.seeds))}]",
+        f"--seeds=[{','.join(map(str, study.demo_seeds))}]",
         "--drop_noops=true",
         f"--action_noise={a.action_noise}",
         f"--start_offset={a.start_offset}",

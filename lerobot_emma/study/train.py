@@ -11,14 +11,16 @@ from lerobot_emma.study.common import REPO_ID, Study, normalization_mapping, slu
 def train(study: Study, variant: str, flags: list[str]) -> float:
     """`lerobot-train` for one variant (`flags`: its policy flags); its wall time (from the saved record
     when the variant is already trained)."""
-    folder = study.out / "train" / slug(variant)
+    folder = study.run_dir / "train" / slug(variant)
     record = folder / "emma_study_train.json"
     if study.checkpoint(variant).is_dir() and record.exists():
-        print(f"[train] {variant}: checkpoint exists: kept")
+        print(f"[train] {variant}, seed {study.train_seed}: checkpoint exists: kept")
         return json.loads(record.read_text())["train_s"]
     shutil.rmtree(folder, ignore_errors=True)  # an interrupted run: lerobot-train wants a fresh folder
     a = study.args
-    print(f"[train] {variant}: lerobot-train, {a.steps} steps of batch {a.batch_size}")
+    print(
+        f"[train] {variant}, seed {study.train_seed}: lerobot-train, {a.steps} steps of batch {a.batch_size}"
+    )
     seconds = study.run(
         [
             *study.command("lerobot-train"),
@@ -44,10 +46,10 @@ def train(study: Study, variant: str, flags: list[str]) -> float:
             f"--save_freq={a.steps}",
             f"--log_freq={max(1, a.steps // 20)}",
             f"--num_workers={a.num_workers}",
-            f"--seed={a.seed}",
+            f"--seed={study.train_seed}",
             f"--output_dir={folder}",
         ],
-        study.out / "logs" / f"train_{slug(variant)}.log",
+        study.run_dir / "logs" / f"train_{slug(variant)}.log",
     )
     record.write_text(json.dumps({"train_s": seconds}))
     return seconds

@@ -41,6 +41,14 @@ ABLATIONS = {
 }
 
 
+def study_order(cell: dict) -> tuple:
+    """References first, then the variants as the study runs them (trained, then inference-only), each
+    by seed."""
+    order = [*VARIANTS, *ECOT, *ABLATIONS, *INFERENCE_VARIANTS]
+    known = order.index(cell["variant"]) if cell["variant"] in order else len(order)
+    return (cell["seed"] is not None, known, cell["seed"] or 0)
+
+
 def select(args: argparse.Namespace) -> tuple[dict[str, list[str]], dict[str, tuple[str, list[str]]]]:
     """The trained and the inference-only variants that `--ecot`, `--ablations`, `--refresh-variants` and
     `--variants` ask for; an unknown name in `--variants` stops with the choices."""

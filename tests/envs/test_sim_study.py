@@ -149,22 +149,14 @@ def test_the_installed_wheel_sets_up_the_sim_and_runs_the_study(sim_ready, share
         assert 0.0 < rows[variant, "train"]["first_frame_p"]["0"] < 1.0  # a probability, not a loss
         context, token = rows[variant, "train"]["first_frame_token"]["0"]  # which decision that is
         assert isinstance(context, str) and isinstance(token, str)
-        assert (out / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
+        assert (out / "seed1000" / "train" / variant / "checkpoints" / "last" / "pretrained_model").is_dir()
     assert 0.0 <= rows["emma_x", "train"]["parse_rate"] <= 1.0
     assert 0.0 <= rows["ecot", "train"]["parse_rate"] <= 1.0
-    ecot_config = out / "train" / "ecot" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    trained = out / "seed1000" / "train"  # the default training seed's folder
+    ecot_config = trained / "ecot" / "checkpoints" / "last" / "pretrained_model" / "config.json"
     assert json.loads(ecot_config.read_text())["cot_format"] == "ecot"
-    ablated = json.loads(
-        (
-            out
-            / "train"
-            / "emma_x_wo_motion_plan"
-            / "checkpoints"
-            / "last"
-            / "pretrained_model"
-            / "config.json"
-        ).read_text()
-    )
+    ablated = trained / "emma_x_wo_motion_plan" / "checkpoints" / "last" / "pretrained_model"
+    ablated = json.loads((ablated / "config.json").read_text())
     assert ablated["without_motion_plan"] is True
     assert rows["openvla", "train"]["parse_rate"] is None
     demos = json.loads((out / "demos" / "meta" / "info.json").read_text())
@@ -178,8 +170,15 @@ def test_the_installed_wheel_sets_up_the_sim_and_runs_the_study(sim_ready, share
     assert on_grid["observation.emma.subtask"][0] == "reach the carrot"
     np.testing.assert_array_equal(on_grid["action"], expert["action"])  # the same labels (and grid) ...
     assert not np.array_equal(on_grid["observation.state"], expert["observation.state"])  # ... replayed
-    assert "| emma_x | held-out | 0/1 (0%) |" in log
-    assert "least likely target token" in log and "emma_x: min " in log
+    assert "| emma_x | 1000 | held-out | 0/1 (0%) |" in log
+    assert "least likely target token" in log and "emma_x, seed 1000: min " in log
+    [results] = (out / "results").iterdir()  # one setting; a cell per (variant, seed), references apart
+    assert f"7 result cells in {results}" in log
+    assert sorted(p.stem for p in results.glob("*.json")) == sorted(
+        ["setting", "expert", "expert_MIN_MAX_256_bin_tokens", "emma_x_seed1000", "openvla_seed1000",
+         "ecot_seed1000", "emma_x_wo_motion_plan_seed1000", "emma_x_background_seed1000"]
+    )  # fmt: skip
+    assert "| emma_x | train | 1000 | 0/1 | 0% | 0-0 | 0/1 (0%) | 0%-79% |" in log  # pooled, Wilson 0/1
     background = rows["emma_x background", "train"]  # emma_x's weights, evaluated with the flag
     assert background["weights"] == "emma_x" and set(background["successes"]) == {"0"}
     assert "action_accuracy" not in background and "emma_x's checkpoint with" in log
@@ -188,3 +187,15 @@ def test_the_installed_wheel_sets_up_the_sim_and_runs_the_study(sim_ready, share
     assert "[demos]" in rerun and "exists: kept" in rerun
     assert rerun.count("checkpoint exists: kept") == 5  # the background row's emma_x once more
     assert "lerobot-eval on layouts" not in rerun
+
+    more = _run(
+        [str(bin_dir / "emma-sim-study"), f"--out={out}", *FLAGS, "--seeds=1000,2000", "--variants=openvla"],
+        user,
+        env,
+    )
+    assert (
+        "[train] openvla, seed 2000: lerobot-train" in more
+        and "openvla, seed 1000: checkpoint exists" in more
+    )
+    assert (results / "openvla_seed2000.json").exists() and "8 result cells in" in more
+    assert "| openvla | train | 1000, 2000 | " in more and "| emma_x | train | 1000 | " in more  # all cells

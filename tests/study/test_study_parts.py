@@ -7,8 +7,10 @@ import argparse
 import pytest
 
 from lerobot_emma.study.cli import parse_args
-from lerobot_emma.study.common import layouts, layouts_label, runs, slug
+from lerobot_emma.study.common import Study, layouts, layouts_label, runs, seeds, slug
+from lerobot_emma.study.evaluate import chunks
 from lerobot_emma.study.report import table
+from lerobot_emma.study.results import pooled
 from lerobot_emma.study.variants import select
 
 
@@ -17,6 +19,9 @@ def test_layout_specs_runs_and_labels():
     assert runs([0, 1, 2, 5, 7, 8]) == [(0, 3), (5, 1), (7, 2)]
     assert layouts_label([0, 1, 2, 5]) == "0-2,5"
     assert slug("emma_x w/o look-ahead gripper") == "emma_x_wo_look_ahead_gripper"
+    assert seeds("2000,1000,2000") == [2000, 1000]
+    with pytest.raises(SystemExit, match="at least one seed"):
+        seeds(" ")
 
 
 def test_flags_pick_the_variants():
@@ -36,6 +41,7 @@ def test_the_report_counts_successes_and_names_failed_layouts():
         {"variant": "expert", "layouts": "train", "successes": {0: True, 1: True}},
         {
             "variant": "emma_x",
+            "seed": 1000,
             "layouts": "train",
             "successes": {0: True, 1: False},
             "action_accuracy": 0.5,
@@ -47,9 +53,23 @@ def test_the_report_counts_successes_and_names_failed_layouts():
             "s_per_episode": 2.0,
         },
     ]
-    text = table(args, rows, {"train": [0, 1]})
-    assert "| expert | train | 2/2 (100%) | - | - | - | - | - |" in text
-    assert "| emma_x | train | 1/2 (50%) | 50.0% | 25.0% | 100% | 2.0 min | 2.0 |" in text
-    assert "Failed training layouts: expert: none; emma_x: [1]" in text
-    assert "emma_x: [None, 3]" in text and "emma_x: min 0.40, median 0.90, 1 of 2 below 0.5" in text
+    text = table(args, rows, {"train": [0, 1]}, pooled([{"rows": rows}]))
+    assert "| expert | - | train | 2/2 (100%) | - | - | - | - | - |" in text
+    assert "| emma_x | 1000 | train | 1/2 (50%) | 50.0% | 25.0% | 100% | 2.0 min | 2.0 |" in text
+    assert "| emma_x | train | 1000 | 1/2 | 50% | 1-1 | 1/2 (50%) | 9%-91% |" in text  # Wilson 1/2
+    assert "Failed training layouts: expert: none; emma_x, seed 1000: [1]" in text
+    assert "emma_x, seed 1000: [None, 3]" in text
+    assert "emma_x, seed 1000: min 0.40, median 0.90, 1 of 2 below 0.5" in text
     assert "`emma-sim-study " in text and isinstance(args, argparse.Namespace)
+
+
+def test_eval_workers_share_each_run_of_layouts():
+    study = Study(parse_args(["--eval-workers=3"]), train_seed=1000)
+    assert chunks(study, list(range(24))) == [(0, 8), (8, 8), (16, 8)]
+    study = Study(parse_args(["--eval-workers=2"]), train_seed=1000)
+    assert chunks(study, [*range(7), 10, 11]) == [(0, 4), (4, 3), (10, 1), (11, 1)]
+    assert Study(parse_args([]), train_seed=2000).checkpoint("emma_x").parts[-6:-3] == (
+        "seed2000",
+        "train",
+        "emma_x",
+    )
