@@ -67,7 +67,7 @@ def table(
             f"{greedy} | {parse} | {train} | {eval_s} |"
         )
     failed = {
-        label(row): [k for k, ok in row["successes"].items() if not ok]
+        label(row): [int(k) for k, ok in row["successes"].items() if not ok]
         for row in rows
         if row["layouts"] == "train"
     }
@@ -165,7 +165,10 @@ def chart(summary: list[dict], path: Path) -> None:
     ax.set_xticks(range(len(summary)), labels, fontsize=8)
     ax.set_ylim(0, 110)
     ax.set_ylabel("closed-loop success (%)")
-    ax.set_title("lerobot-eval, simpler_bridge: pooled over seeds, 95 % Wilson (dots: seeds; grey: experts)")
+    ax.set_title("lerobot-eval, simpler_bridge: pooled over seeds, 95 % Wilson", fontsize=10)
+    ax.set_xlabel(
+        "bars: pooled rate; whiskers: 95 % Wilson interval; dots: seeds; grey: scripted experts", fontsize=7
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -81,14 +81,18 @@ def cell_name(cell: dict) -> str:
 
 
 def write_cell(folder: Path, cell: dict, args: argparse.Namespace) -> Path:
-    """`<folder>/<cell name>.json`, atomically, with `setting.json` beside it."""
+    """`<folder>/<cell name>.json`, atomically, with `setting.json` beside it; left as it is when it
+    already holds these rows."""
     folder.mkdir(parents=True, exist_ok=True)
     about = folder / "setting.json"
     if not about.exists():
         _write(about, {"setting": setting(args), "id": setting_id(args)})
-    record = {**cell, "setting": setting(args), "command": " ".join(["emma-sim-study", *sys.argv[1:]])}
-    record["commit"] = commit()
     path = folder / f"{cell_name(cell)}.json"
+    rows = json.loads(json.dumps(cell["rows"], default=str))
+    if path.exists() and json.loads(path.read_text()).get("rows") == rows:
+        return path  # a rerun that measured nothing new keeps the command and commit that measured it
+    record = {**cell, "rows": rows, "setting": setting(args)}
+    record |= {"command": " ".join(["emma-sim-study", *sys.argv[1:]]), "commit": commit()}
     _write(path, record)
     return path
 

@@ -39,6 +39,12 @@ def test_cells_are_read_back_and_pooled_over_seeds(tmp_path):
     ]  # fmt: skip
     written = json.loads((folder / "emma_x_seed3000.json").read_text())
     assert written["command"].startswith("emma-sim-study") and written["commit"]
+    (folder / "emma_x_seed3000.json").write_text(json.dumps({**written, "commit": "abc1234"}))
+    write_cell(folder, _cell("emma_x", 3000, 20), args)  # a rerun from the cached stages: nothing new
+    assert json.loads((folder / "emma_x_seed3000.json").read_text())["commit"] == "abc1234"
+    write_cell(folder, _cell("emma_x", 3000, 19), args)  # measured again, differently: replaced
+    assert json.loads((folder / "emma_x_seed3000.json").read_text())["commit"] != "abc1234"
+    write_cell(folder, _cell("emma_x", 3000, 20), args)
     assert json.loads((folder / "setting.json").read_text())["setting"]["task"] == "put_carrot_on_plate"
 
     summary = {row["variant"]: row for row in pooled(read_cells(folder, args))}
