@@ -13,12 +13,14 @@ minutes, run by `make test-long` (CI runs it).
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import shutil
 import subprocess
 import sys
 import sysconfig
+import tomllib
 import venv
 import zipfile
 from pathlib import Path
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from packaging.requirements import Requirement
 
 pytestmark = pytest.mark.long
 
@@ -60,10 +63,24 @@ def _wheel(out: Path) -> Path:
     this environment's setuptools builds it."""
     ignore = shutil.ignore_patterns(".*", "build", "outputs", "*.egg-info", "__pycache__")
     source = shutil.copytree(REPO, out / "source", ignore=ignore)
-    command = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(out)]
+    command = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", str(out)]
+    if _builds_offline():
+        command.append("--no-build-isolation")
     _run([*command, str(source)], out, dict(os.environ))
     [wheel] = out.glob("lerobot_policy_emma-*.whl")
     return wheel
+
+
+def _builds_offline() -> bool:
+    """Whether this environment's setuptools meets `pyproject.toml`'s build requirement (else pip fetches
+    one into an isolated build environment)."""
+    requirement = Requirement(
+        tomllib.loads((REPO / "pyproject.toml").read_text())["build-system"]["requires"][0]
+    )
+    try:
+        return requirement.specifier.contains(importlib.metadata.version("setuptools"))
+    except importlib.metadata.PackageNotFoundError:
+        return False
 
 
 def _fresh_venv(folder: Path, wheel: Path) -> Path:
