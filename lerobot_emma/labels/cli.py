@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from lerobot_emma.labels.gripper import binarize_gripper
 from lerobot_emma.labels.segmentation import PRESETS, SegmentationConfig, segment_timeline
 from lerobot_emma.labels.trajectory import LabelConfig, LabelResult, TrajectoryLabels, iter_label_trajectories
 from lerobot_emma.utils.cli import parse_config
+from lerobot_emma.utils.files import write_text_atomically
 from lerobot_emma.utils.paths import bridge_rlds_sample_dir
 
 PAPER_FRAMES_PER_SEGMENT = 5.5
@@ -85,13 +85,6 @@ def _timeline(episode: Episode, labels: TrajectoryLabels, segmentation: Segmenta
     )
 
 
-def _write_atomically(path: Path, lines: list[str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text("".join(line + "\n" for line in lines))
-    os.replace(partial, path)
-
-
 def _read_episodes(cfg: LabelJobConfig, episodes: list[Episode], problems: list[str]) -> Iterator[tuple]:
     """Stream (states, actions) while keeping each Episode; an unreadable episode is recorded and skipped."""
     for candidate in iter_rlds_candidates(cfg.data_dir or bridge_rlds_sample_dir(), cfg.split):
@@ -131,7 +124,7 @@ def run(cfg: LabelJobConfig) -> int:
         counts.append((len(episode), result.labels.num_segments))
         if len(counts) <= cfg.show:
             print(_timeline(episode, result.labels, config.segmentation))
-    _write_atomically(cfg.out, lines)
+    write_text_atomically(cfg.out, "".join(line + "\n" for line in lines))
     _print_summary(counts, problems, cfg)
     return 1 if problems else 0
 

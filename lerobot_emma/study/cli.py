@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     train_ids, held_out = layouts(args.train_layouts), layouts(args.eval_layouts)
     layout_sets = {"train": train_ids, **({"held-out": held_out} if held_out else {})}
-    results = (args.docs if args.record else Path(args.out)) / "results" / setting_id(args)
+    name = setting_id(args)
+    results = (args.docs if args.record else Path(args.out)) / "results" / name
     rows = []
     for cell in cells(args, layout_sets):  # each written as soon as it is measured
         write_cell(results, cell, args)
@@ -156,11 +157,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     kept = sorted(read_cells(results, args), key=study_order)  # this run's and earlier ones' alike
     print(f"{len(kept)} result cells in {results}")
-    section = table(args, [row for cell in kept for row in cell["rows"]], layout_sets, pooled(kept))
-    publish(section, f"sim_study_{setting_id(args)}", record=args.record, doc=args.docs / "benchmarks.md")
+    summary = pooled(kept)
+    section = table(args, [row for cell in kept for row in cell["rows"]], layout_sets, summary)
+    publish(section, f"sim_study_{name}", record=args.record, doc=args.docs / "benchmarks.md")
     if args.record:
-        image = args.docs / "img" / f"sim_study_{setting_id(args)}.png"
-        chart(pooled(kept), image)
+        image = args.docs / "img" / f"sim_study_{name}.png"
+        chart(summary, image)
         print(f"chart: {image}")
     return 0
 

@@ -14,7 +14,6 @@ import argparse
 import hashlib
 import json
 import math
-import os
 import re
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import lerobot_emma
 from lerobot_emma.study.common import slug
+from lerobot_emma.utils.files import write_text_atomically
 
 # flags that choose what runs, or where it is written, not what a cell measures
 NOT_SETTING = {
@@ -83,7 +83,6 @@ def cell_name(cell: dict) -> str:
 def write_cell(folder: Path, cell: dict, args: argparse.Namespace) -> Path:
     """`<folder>/<cell name>.json`, atomically, with `setting.json` beside it; left as it is when it
     already holds these rows."""
-    folder.mkdir(parents=True, exist_ok=True)
     about = folder / "setting.json"
     if not about.exists():
         _write(about, {"setting": setting(args), "id": setting_id(args)})
@@ -98,9 +97,7 @@ def write_cell(folder: Path, cell: dict, args: argparse.Namespace) -> Path:
 
 
 def _write(path: Path, data: dict) -> None:
-    partial = path.with_suffix(".json.partial")
-    partial.write_text(json.dumps(data, indent=1, default=str) + "\n")
-    os.replace(partial, path)
+    write_text_atomically(path, json.dumps(data, indent=1, default=str) + "\n")
 
 
 def read_cells(folder: Path, args: argparse.Namespace) -> list[dict]:

@@ -23,6 +23,7 @@ from PIL import Image
 
 from lerobot_emma.policy.processor_emma import EMMA_GRID
 from lerobot_emma.reasoning.cot import ParsedReasoning
+from lerobot_emma.utils.files import write_text_atomically
 from lerobot_emma.utils.progress import progress
 from lerobot_emma.viz.overlay import annotated_frame, caption_lines, same_size, segment_colour
 from lerobot_emma.viz.video import write_video
@@ -205,9 +206,7 @@ def save_summary(records: list[dict[str, Any]], out_dir: Path) -> Path:
         "episodes": records,
     }
     path = out_dir / "rollout_info.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(path)
+    write_text_atomically(path, json.dumps(summary, indent=2))
     return path
 
 
