@@ -22,6 +22,9 @@ MOTION_PLAN = "observation.emma.motion_plan"
 SUBTASK = "observation.emma.subtask"
 REASON = "observation.emma.reason"
 GRIPPER_PX = "observation.emma.gripper_px"
+# A robot that knows its gripper pixel (the sim robot, a robot-side detector) reports it as two motor-like
+# values, (x, y) fractions of width/height; LeRobot files them into `observation.state` by these names.
+ROBOT_GRIPPER_PX = ("gripper_px.x", "gripper_px.y")
 LOOKAHEAD_GRIPPER_PX = "observation.emma.lookahead_gripper_px"
 # What a released dataset fixes that the columns above cannot say (`annotate.release`); "" elsewhere.
 POLICY_BINS = "observation.emma.policy_bins"

@@ -8,8 +8,8 @@ from lerobot_emma.bridge.raw import (
     read_raw_trajectory,
 )
 from lerobot_emma.bridge.rlds import episode_from_example, iter_rlds_candidates, read_rlds, shard_paths
-from lerobot_emma.bridge.safe_pickle import UnsafePickleError, load_pickle
 from lerobot_emma.bridge.tfrecord import CorruptRecordError, iter_records, parse_example
+from lerobot_emma.utils.safe_pickle import UnsafePickleError, load_pickle
 
 __all__ = [
     "CorruptRecordError",

@@ -27,8 +27,8 @@ import numpy as np
 from PIL import Image
 
 from lerobot_emma.bridge.rlds import BRIDGE_FPS, STATE_DIM
-from lerobot_emma.bridge.safe_pickle import load_pickle
 from lerobot_emma.episode import Episode, EpisodeCandidate
+from lerobot_emma.utils.safe_pickle import load_pickle
 
 LATENCY_FIXED = datetime(2021, 7, 23)  # data collected before this date has a one-step camera lag
 DATED_FOLDER_FORMAT = "%Y-%m-%d_%H-%M-%S"

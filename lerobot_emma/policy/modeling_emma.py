@@ -189,6 +189,15 @@ class EmmaPolicy(PreTrainedPolicy):
         self.last_staleness = []
         self._rows = []
 
+    def bind_rows(self, rows: list[RowState]) -> None:
+        """The next step's batch rows carry these states, one per row, kept by the caller between steps.
+
+        For a server batching several clients (`lerobot_emma.serve`): each client keeps its own reasoning,
+        queue and staleness however the batches are made up; a new `RowState()` starts its episode.
+        """
+        self._rows = rows
+        self.last_reasoning = [ParsedReasoning() for _ in rows]
+
     @property
     def last_info(self) -> dict[str, list[Any]]:
         """The last step per row as plain values, for an env's `info`, a log line or JSON: the parsed

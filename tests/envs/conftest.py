@@ -9,7 +9,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
+from lerobot.datasets import LeRobotDataset
+from lerobot.policies.factory import make_policy
+from policy_fixtures import tiny_config
 
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 from lerobot_emma.utils.paths import shared_dir
 
 # ManiSkill reads MS_ASSET_DIR once, at import: point it at the shared assets before anything imports it.
@@ -56,3 +61,17 @@ def sim_dataset(sim_ready: None, tmp_path_factory: pytest.TempPathFactory) -> Pa
     ]
     assert main(args) == 0
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(sim_dataset: Path, llama2_tokenizer_model: Path, tmp_path_factory) -> Path:
+    """A tiny random-weight Emma policy with processors fitted to the recorded sim demos."""
+    torch.manual_seed(0)
+    config = tiny_config(llama2_tokenizer_model, max_new_tokens=32)
+    meta = LeRobotDataset("local/sim_expert", root=sim_dataset).meta
+    policy = make_policy(config, ds_meta=meta)
+    pre, post = make_emma_pre_post_processors(config, dataset_stats=meta.stats)
+    checkpoint = tmp_path_factory.mktemp("emma") / "checkpoint"
+    for part in (policy, pre, post):
+        part.save_pretrained(checkpoint)
+    return checkpoint

@@ -6,16 +6,11 @@ import json
 from pathlib import Path
 
 import av
-import pytest
-import torch
-from lerobot.datasets import LeRobotDataset
 from lerobot.envs.factory import make_env
 from lerobot.envs.utils import preprocess_observation
-from lerobot.policies.factory import make_policy
-from policy_fixtures import run_module, tiny_config
+from policy_fixtures import run_module
 
 from lerobot_emma.envs import SimplerBridgeEnvConfig
-from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
 
 EVAL_STEPS = 2
 
@@ -34,20 +29,6 @@ def test_lerobot_builds_the_env_from_the_config(sim_ready):
     assert batch["observation.images.image_0"].shape == (1, 3, 256, 256)
     assert batch["observation.state"].shape == (1, 7)
     assert batch["observation.emma.gripper_px"].shape == (1, 2)
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(sim_dataset: Path, llama2_tokenizer_model: Path, tmp_path_factory) -> Path:
-    """A tiny random-weight Emma policy with processors fitted to the recorded sim demos."""
-    torch.manual_seed(0)
-    config = tiny_config(llama2_tokenizer_model, max_new_tokens=32)
-    meta = LeRobotDataset("local/sim_expert", root=sim_dataset).meta
-    policy = make_policy(config, ds_meta=meta)
-    pre, post = make_emma_pre_post_processors(config, dataset_stats=meta.stats)
-    checkpoint = tmp_path_factory.mktemp("emma") / "checkpoint"
-    for part in (policy, pre, post):
-        part.save_pretrained(checkpoint)
-    return checkpoint
 
 
 EVAL_FLAGS = [

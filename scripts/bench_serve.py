@@ -1,0 +1,331 @@
+"""Benchmark: `emma-serve` with 1, 2, 4 and 8 robots at once, tiny backbone, as the robots see it.
+
+    python scripts/bench_serve.py [--seconds 12] [--clients 1,2,4,8] [--device cpu] [--no-record]
+
+Everything runs in this process on loopback: the server (`start_server`) and one LeRobot `RobotClient`
+per robot, each on its own gRPC connection, driving a scripted robot (a random 256x256 frame, state and
+gripper pixel per step; no simulator, so the robots cost nothing beside the server). One action per
+chunk, the clients' control loops at 100 Hz so the server is the bottleneck. Per configuration:
+aggregate executed actions/s, and p50/p95 of the interval between a robot's consecutive actions (its step
+latency). The ceiling is the bare policy step (`ServedPolicy.step`, no gRPC) at batch 1 and at batch N:
+what batching can give at best on this device. Then LeRobot 0.6.1's own `PolicyServer` with one client
+and a LeRobot policy of similar size (ACT, random init), which serves one robot at a time. Writes the
+`bench_serve` section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import tempfile
+import threading
+import time
+from concurrent import futures
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import torch
+from benchlib import machine, publish
+from lerobot.async_inference import robot_client
+from lerobot.async_inference.configs import PolicyServerConfig, RobotClientConfig
+from lerobot.async_inference.helpers import TimedObservation
+from lerobot.async_inference.policy_server import PolicyServer
+from lerobot.async_inference.robot_client import RobotClient
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.robots.config import RobotConfig
+from lerobot.robots.robot import Robot
+from lerobot.transport import services_pb2_grpc
+
+from lerobot_emma import schema
+from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.policy.processor_emma import make_emma_pre_post_processors
+from lerobot_emma.policy.refresh import RowState
+from lerobot_emma.serve.server import ServeConfig, ServedPolicy, start_server
+from lerobot_emma.serve.wire import ClientSpec
+from lerobot_emma.utils.paths import shared_dir
+
+SIZE = 256
+TASK = "put the carrot on the plate"
+FORMATS = {"openvla": {"cot_format": "openvla"}, "emma_x": {"cot_format": "emma_x", "max_new_tokens": 48}}
+
+
+@RobotConfig.register_subclass("emma_bench_scripted")
+@dataclass(kw_only=True)
+class BenchRobotConfig(RobotConfig):
+    seed: int = 0
+    gripper_pixel: bool = True  # also report gripper_px.x/y (LeRobot's server would take them for state)
+
+
+class BenchRobot(Robot):
+    """Random observations, recorded action times."""
+
+    config_class = BenchRobotConfig
+    name = "emma_bench_scripted"
+
+    def __init__(self, config: BenchRobotConfig) -> None:
+        super().__init__(config)
+        self.rng = np.random.default_rng(config.seed)
+        self.names = [*schema.POSE_NAMES, *(schema.ROBOT_GRIPPER_PX if config.gripper_pixel else ())]
+        self.times: list[float] = []
+        self.connected = False
+
+    @property
+    def observation_features(self) -> dict:
+        return {**dict.fromkeys(self.names, float), "image_0": (SIZE, SIZE, 3)}
+
+    @property
+    def action_features(self) -> dict:
+        return dict.fromkeys(schema.ACTION_NAMES, float)
+
+    is_connected = property(lambda self: self.connected)
+    is_calibrated = property(lambda self: True)
+
+    def connect(self, calibrate: bool = True) -> None:
+        self.connected = True
+
+    def calibrate(self) -> None:
+        pass
+
+    def configure(self) -> None:
+        pass
+
+    def get_observation(self) -> dict[str, Any]:
+        values = self.rng.uniform(-0.2, 0.2, len(self.names))
+        values[7:] += 0.5  # the gripper pixel, in (0, 1)
+        observation = {name: float(v) for name, v in zip(self.names, values, strict=True)}
+        return observation | {"image_0": self.rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)}
+
+    def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
+        self.times.append(time.perf_counter())
+        return action
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def _features(camera: str) -> tuple[dict, dict, dict]:
+    inputs = {
+        camera: PolicyFeature(type=FeatureType.VISUAL, shape=(3, SIZE, SIZE)),
+        schema.STATE: PolicyFeature(type=FeatureType.STATE, shape=(7,)),
+    }
+    outputs = {schema.ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))}
+    bound = torch.full((7,), 0.3)
+    stats = {
+        key: {"min": -bound, "max": bound, "q01": -bound, "q99": bound, "mean": bound * 0, "std": bound}
+        for key in (schema.STATE, schema.ACTION, camera)
+    }
+    half = torch.full((3, 1, 1), 0.5)
+    stats[camera] = {"min": half * 0, "max": half * 2, "mean": half, "std": half / 2}
+    return inputs, outputs, stats
+
+
+def emma_checkpoint(folder: Path, device: str, **fields: Any) -> Path:
+    tokenizer = shared_dir() / "data" / "llama2_tokenizer" / "tokenizer.model"
+    config = EmmaConfig(
+        backbone="tiny", tokenizer_path=str(tokenizer), device=device, dtype="float32", **fields
+    )
+    config.input_features, config.output_features, stats = _features(config.camera_key)
+    torch.manual_seed(0)
+    for part in (EmmaPolicy(config), *make_emma_pre_post_processors(config, dataset_stats=stats)):
+        part.save_pretrained(folder)
+    return folder
+
+
+def act_checkpoint(folder: Path, device: str) -> tuple[Path, int]:
+    config = ACTConfig(device=device, pretrained_backbone_weights=None, push_to_hub=False)
+    config.input_features, config.output_features, stats = _features("observation.images.image_0")
+    torch.manual_seed(0)
+    policy = ACTPolicy(config)
+    for part in (policy, *make_pre_post_processors(config, dataset_stats=stats)):
+        part.save_pretrained(folder)
+    return folder, sum(p.numel() for p in policy.parameters())
+
+
+# ------------------------------------------------------------------------------------------ clients
+
+
+@contextlib.contextmanager
+def own_connections():
+    """Each RobotClient on a gRPC connection of its own (in one process they would share one)."""
+    original = robot_client.grpc_channel_options
+    robot_client.grpc_channel_options = lambda *a, **k: [
+        *original(*a, **k),
+        ("grpc.use_local_subchannel_pool", 1),
+    ]
+    try:
+        yield
+    finally:
+        robot_client.grpc_channel_options = original
+
+
+def run_clients(
+    port: int,
+    checkpoint: Path,
+    policy_type: str,
+    n: int,
+    seconds: float,
+    chunk: int,
+    gripper_pixel: bool = True,
+) -> dict:
+    """`n` RobotClients at once for `seconds` (after a warm-up); actions/s and step-latency quantiles."""
+    clients = []
+    with own_connections():
+        for i in range(n):
+            config = RobotClientConfig(
+                policy_type=policy_type,
+                pretrained_name_or_path=str(checkpoint),
+                robot=BenchRobotConfig(seed=i, gripper_pixel=gripper_pixel),
+                actions_per_chunk=chunk,
+                server_address=f"127.0.0.1:{port}",
+                task=TASK,
+                fps=100,
+            )
+            clients.append(RobotClient(config))
+    threads = []
+    for client in clients:
+        if not client.start():
+            raise RuntimeError("a bench client was refused")
+        threads += [
+            threading.Thread(target=client.receive_actions, daemon=True),
+            threading.Thread(target=client.control_loop, args=(TASK,), daemon=True),
+        ]
+    for thread in threads:
+        thread.start()
+    time.sleep(min(3.0, seconds / 3))  # warm-up: first batches, allocator
+    start = time.perf_counter()
+    time.sleep(seconds)
+    end = time.perf_counter()
+    for client in clients:
+        client.shutdown_event.set()
+    for thread in threads:
+        thread.join(timeout=10)
+    for client in clients:
+        client.stop()
+    intervals, count = [], 0
+    for client in clients:
+        times = [t for t in client.robot.times if start <= t <= end]
+        count += len(times)
+        intervals += list(np.diff(times))
+    quantiles = np.quantile(intervals, [0.5, 0.95]) if intervals else [float("nan")] * 2
+    return {"actions_s": count / (end - start), "p50_ms": 1000 * quantiles[0], "p95_ms": 1000 * quantiles[1]}
+
+
+def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 6) -> float:
+    """Policy steps/s of `ServedPolicy.step` at `batch` rows (no gRPC): the ceiling."""
+    robot = BenchRobot(BenchRobotConfig())
+    names = tuple(schema.POSE_NAMES)
+    spec = ClientSpec("image_0", (SIZE, SIZE, 3), names, tuple(schema.ROBOT_GRIPPER_PX), 1)
+    rows = [RowState() for _ in range(batch)]
+
+    def observations() -> list:
+        return [
+            (spec, TimedObservation(time.time(), 0, robot.get_observation() | {"task": TASK})) for _ in rows
+        ]
+
+    served.step(rows, observations())
+    start = time.perf_counter()
+    for _ in range(repeats):
+        served.step(rows, observations())
+    return batch * repeats / (time.perf_counter() - start)
+
+
+def bench_emma(folder: Path, fmt: str, args: argparse.Namespace) -> list[dict]:
+    checkpoint = emma_checkpoint(folder / fmt, args.device, **FORMATS[fmt])
+    rows = []
+    running = start_server(ServeConfig(policy_path=str(checkpoint), port=0, batch_window_ms=args.window_ms))
+    try:
+        ceiling_one = bare_steps_s(running.service.served, 1)
+        for n in args.clients:
+            result = run_clients(running.port, checkpoint, "emma", n, args.seconds, 1)
+            result |= {
+                "format": fmt,
+                "clients": n,
+                "ceiling": bare_steps_s(running.service.served, n) / ceiling_one,
+            }
+            batcher = running.service.batcher
+            result["mean_batch"] = batcher.rows / max(1, batcher.batches)
+            batcher.rows = batcher.batches = 0
+            rows.append(result)
+            print(result, flush=True)
+    finally:
+        running.stop()
+    return rows
+
+
+def bench_lerobot(folder: Path, args: argparse.Namespace) -> dict:
+    """LeRobot's PolicyServer, ACT, one client (it serves one robot at a time)."""
+    checkpoint, params = act_checkpoint(folder / "act", args.device)
+    service = PolicyServer(PolicyServerConfig(host="127.0.0.1", port=8080, fps=100, inference_latency=0))
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(service, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        # LeRobot stamps a chunk from the observation's own step, which its client has executed already: of
+        # a 2-action chunk one action executes (of a 1-action chunk none, after the first).
+        result = run_clients(port, checkpoint, "act", 1, args.seconds, 2, gripper_pixel=False)
+    finally:
+        server.stop(0)
+    return result | {"params_m": params / 1e6}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=12.0, help="measured seconds per configuration")
+    parser.add_argument("--clients", default="1,2,4,8", help="concurrent robots per configuration")
+    parser.add_argument("--formats", default="openvla,emma_x")
+    parser.add_argument("--window-ms", type=float, default=20.0, help="emma-serve --batch-window-ms")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-record", action="store_true", help="print only; leave docs/benchmarks.md alone")
+    args = parser.parse_args()
+    args.clients = [int(n) for n in args.clients.split(",")]
+    with tempfile.TemporaryDirectory() as folder:
+        rows = [row for fmt in args.formats.split(",") for row in bench_emma(Path(folder), fmt, args)]
+        lerobot = bench_lerobot(Path(folder), args)
+    print("lerobot", lerobot)
+    if not args.no_record:
+        publish("bench_serve", report(rows, lerobot, args))
+
+
+def report(rows: list[dict], lerobot: dict, args: argparse.Namespace) -> str:
+    lines = [
+        f"`python scripts/bench_serve.py --seconds {args.seconds:g}` ({dt.date.today()}, {machine()}, "
+        f"device {args.device}, tiny backbone, float32; server and clients in one process on loopback, one "
+        f"action per chunk, `--batch-window-ms {args.window_ms:g}`).",
+        "",
+        "| format | robots | actions/s | vs 1 robot | step p50 ms | step p95 ms | p95 vs 1 robot "
+        "| mean batch | bare policy step at this batch vs batch 1 (ceiling) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for fmt in dict.fromkeys(r["format"] for r in rows):
+        mine = [r for r in rows if r["format"] == fmt]
+        one = mine[0]
+        for r in mine:
+            lines.append(
+                f"| {fmt} | {r['clients']} | {r['actions_s']:.1f} | {r['actions_s'] / one['actions_s']:.2f}x "
+                f"| {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | {r['p95_ms'] / one['p95_ms']:.2f}x "
+                f"| {r['mean_batch']:.2f} | {r['ceiling']:.2f}x |"
+            )
+    lines += [
+        "",
+        f"LeRobot 0.6.1's own `PolicyServer` (one robot at a time) with ACT ({lerobot['params_m']:.0f} M "
+        f"parameters, random init), one robot, 2-action chunks (its timestamps drop the first action of "
+        f"every later chunk): {lerobot['actions_s']:.1f} actions/s, step p50 {lerobot['p50_ms']:.0f} ms, "
+        f"p95 {lerobot['p95_ms']:.0f} ms.",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
