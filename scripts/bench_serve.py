@@ -221,7 +221,7 @@ def run_clients(
     return {"actions_s": count / (end - start), "p50_ms": 1000 * quantiles[0], "p95_ms": 1000 * quantiles[1]}
 
 
-def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 6) -> float:
+def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 10) -> float:
     """Policy steps/s of `ServedPolicy.step` at `batch` rows (no gRPC): the ceiling."""
     robot = BenchRobot(BenchRobotConfig())
     names = tuple(schema.POSE_NAMES)
@@ -243,23 +243,25 @@ def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 6) -> float:
 def bench_emma(folder: Path, fmt: str, args: argparse.Namespace) -> list[dict]:
     checkpoint = emma_checkpoint(folder / fmt, args.device, **FORMATS[fmt])
     rows = []
-    running = start_server(ServeConfig(policy_path=str(checkpoint), port=0, batch_window_ms=args.window_ms))
-    try:
-        ceiling_one = bare_steps_s(running.service.served, 1)
-        for n in args.clients:
+    served = ServedPolicy.load(ServeConfig(policy_path=str(checkpoint)))
+    ceiling_one = bare_steps_s(served, 1)
+    for n in args.clients:  # a server per configuration: no session of the last one lingers
+        config = ServeConfig(policy_path=str(checkpoint), port=0, batch_window_ms=args.window_ms)
+        running = start_server(config, served)
+        try:
             result = run_clients(running.port, checkpoint, "emma", n, args.seconds, 1)
-            result |= {
-                "format": fmt,
-                "clients": n,
-                "ceiling": bare_steps_s(running.service.served, n) / ceiling_one,
-            }
-            batcher = running.service.batcher
-            result["mean_batch"] = batcher.rows / max(1, batcher.batches)
-            batcher.rows = batcher.batches = 0
-            rows.append(result)
-            print(result, flush=True)
-    finally:
-        running.stop()
+        finally:
+            running.stop()
+        batcher = running.service.batcher
+        ceiling = bare_steps_s(served, n) / ceiling_one
+        result |= {
+            "format": fmt,
+            "clients": n,
+            "ceiling": ceiling,
+            "mean_batch": batcher.rows / batcher.batches,
+        }
+        rows.append(result)
+        print(result, flush=True)
     return rows
 
 

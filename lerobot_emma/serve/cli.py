@@ -46,7 +46,7 @@ def parse_args(argv: list[str] | None = None) -> ServeConfig:
         help="the robots' control rate (the spacing of a chunk's timestamps)",
     )
     add("--obs-queue-timeout", type=float, default=2.0, help="seconds GetActions waits for a chunk")
-    add("--session-timeout-s", type=float, default=60.0, help="a silent client loses its session after this")
+    add("--session-timeout-s", type=float, default=10.0, help="a silent client loses its session after this")
     add(
         "--gripper-pixel",
         choices=GRIPPER_PIXEL_SOURCES,

@@ -79,7 +79,9 @@ class ServeConfig:
     max_message_mb: float = 32.0
     fps: float = 5.0  # the robots' control rate: spaces a chunk's timestamps
     obs_queue_timeout: float = 2.0  # how long GetActions waits for a chunk before answering Empty
-    session_timeout_s: float = 60.0  # a client silent this long loses its session (and its slot)
+    # A client silent this long loses its session and its slot (a live RobotClient asks for actions at
+    # least every `obs_queue_timeout`; a closed one says nothing, so silence is how it is seen to be gone).
+    session_timeout_s: float = 10.0
     # Where the prompt's current gripper pixel comes from: the robot's gripper_px.x/y values, OWLv2 + SAM
     # on the server (`gripper.detector`), or nowhere (the prompt says none).
     gripper_pixel: str = "robot"
