@@ -4,11 +4,13 @@
 
 Everything runs in this process on loopback: the server (`start_server`) and one LeRobot `RobotClient`
 per robot, each on its own gRPC connection, driving a scripted robot (a random 256x256 frame, state and
-gripper pixel per step; no simulator, so the robots cost nothing beside the server). One action per
-chunk, the clients' control loops at 100 Hz so the server is the bottleneck. Per configuration:
-aggregate executed actions/s, and p50/p95 of the interval between a robot's consecutive actions (its step
-latency). The ceiling is the bare policy step (`ServedPolicy.step`, no gRPC) at batch 1 and at batch N:
-what batching can give at best on this device. Then LeRobot 0.6.1's own `PolicyServer` with one client
+gripper pixel per step; no simulator). One action per chunk. Per configuration: aggregate executed
+actions/s, and p50/p95 of the latency from an observation's capture to its action's arrival. LeRobot's
+client resends its observation on every control tick while it waits, so on these 2 shared cores 8 clients
+at 100 Hz would spend the server's CPU on 800 observations/s: the robots run at `--client-fps` (20),
+and the baseline is one robot alone at 100 Hz (uncapped). The ceiling is the bare policy step
+(`ServedPolicy.step`, no gRPC) at batch N against batch 1: what batching can give at best on this device.
+Then LeRobot 0.6.1's own `PolicyServer` with one client
 and a LeRobot policy of similar size (ACT, random init), which serves one robot at a time. Writes the
 `bench_serve` section of docs/benchmarks.md.
 """
@@ -169,29 +171,41 @@ def own_connections():
         robot_client.grpc_channel_options = original
 
 
+class TimedClient(RobotClient):
+    """LeRobot's client, also timing each chunk from its observation's capture to its arrival (the first
+    action of a chunk carries the observation's timestamp)."""
+
+    def __init__(self, config: RobotClientConfig) -> None:
+        super().__init__(config)
+        self.arrivals: list[tuple[float, float]] = []  # (arrival, latency) per chunk
+
+    def _aggregate_action_queues(self, incoming_actions, aggregate_fn=None):
+        now = time.time()
+        self.arrivals.append((now, now - incoming_actions[0].get_timestamp()))
+        return super()._aggregate_action_queues(incoming_actions, aggregate_fn)
+
+
 def run_clients(
-    port: int,
-    checkpoint: Path,
-    policy_type: str,
-    n: int,
-    seconds: float,
-    chunk: int,
-    gripper_pixel: bool = True,
+    port: int, checkpoint: Path, policy_type: str, n: int, args: argparse.Namespace, **kw
 ) -> dict:
-    """`n` RobotClients at once for `seconds` (after a warm-up); actions/s and step-latency quantiles."""
+    """`n` RobotClients at once for `args.seconds` (after a warm-up): executed actions/s, and the p50/p95
+    latency from an observation's capture to its actions' arrival. `kw`: `fps` (the clients' control
+    rate), `chunk` (actions per chunk), `gripper_pixel`."""
+    fps, chunk = kw.get("fps", args.client_fps), kw.get("chunk", 1)
     clients = []
     with own_connections():
         for i in range(n):
+            robot = BenchRobotConfig(seed=i, gripper_pixel=kw.get("gripper_pixel", True))
             config = RobotClientConfig(
                 policy_type=policy_type,
                 pretrained_name_or_path=str(checkpoint),
-                robot=BenchRobotConfig(seed=i, gripper_pixel=gripper_pixel),
+                robot=robot,
                 actions_per_chunk=chunk,
                 server_address=f"127.0.0.1:{port}",
                 task=TASK,
-                fps=100,
+                fps=fps,
             )
-            clients.append(RobotClient(config))
+            clients.append(TimedClient(config))
     threads = []
     for client in clients:
         if not client.start():
@@ -202,23 +216,20 @@ def run_clients(
         ]
     for thread in threads:
         thread.start()
-    time.sleep(min(3.0, seconds / 3))  # warm-up: first batches, allocator
-    start = time.perf_counter()
-    time.sleep(seconds)
-    end = time.perf_counter()
+    time.sleep(3.0)  # warm-up: first batches, allocator
+    start, start_wall = time.perf_counter(), time.time()
+    time.sleep(args.seconds)
+    end, end_wall = time.perf_counter(), time.time()
     for client in clients:
         client.shutdown_event.set()
     for thread in threads:
         thread.join(timeout=10)
     for client in clients:
         client.stop()
-    intervals, count = [], 0
-    for client in clients:
-        times = [t for t in client.robot.times if start <= t <= end]
-        count += len(times)
-        intervals += list(np.diff(times))
-    quantiles = np.quantile(intervals, [0.5, 0.95]) if intervals else [float("nan")] * 2
-    return {"actions_s": count / (end - start), "p50_ms": 1000 * quantiles[0], "p95_ms": 1000 * quantiles[1]}
+    count = sum(start <= t <= end for client in clients for t in client.robot.times)
+    latencies = [lat for c in clients for arrival, lat in c.arrivals if start_wall <= arrival <= end_wall]
+    p50, p95 = np.quantile(latencies, [0.5, 0.95]) if latencies else (float("nan"),) * 2
+    return {"actions_s": count / (end - start), "p50_ms": 1000 * p50, "p95_ms": 1000 * p95, "fps": fps}
 
 
 def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 10) -> float:
@@ -242,14 +253,15 @@ def bare_steps_s(served: ServedPolicy, batch: int, repeats: int = 10) -> float:
 
 def bench_emma(folder: Path, fmt: str, args: argparse.Namespace) -> list[dict]:
     checkpoint = emma_checkpoint(folder / fmt, args.device, **FORMATS[fmt])
-    rows = []
     served = ServedPolicy.load(ServeConfig(policy_path=str(checkpoint)))
     ceiling_one = bare_steps_s(served, 1)
-    for n in args.clients:  # a server per configuration: no session of the last one lingers
-        config = ServeConfig(policy_path=str(checkpoint), port=0, batch_window_ms=args.window_ms)
+    runs = [(1, 100)] + [(n, args.client_fps) for n in args.clients]  # first: one robot alone, uncapped
+    rows = []
+    for n, fps in runs:  # a server per configuration: no session of the last one lingers
+        config = ServeConfig(str(checkpoint), port=0, fps=fps, batch_window_ms=args.window_ms)
         running = start_server(config, served)
         try:
-            result = run_clients(running.port, checkpoint, "emma", n, args.seconds, 1)
+            result = run_clients(running.port, checkpoint, "emma", n, args, fps=fps)
         finally:
             running.stop()
         batcher = running.service.batcher
@@ -276,7 +288,7 @@ def bench_lerobot(folder: Path, args: argparse.Namespace) -> dict:
     try:
         # LeRobot stamps a chunk from the observation's own step, which its client has executed already: of
         # a 2-action chunk one action executes (of a 1-action chunk none, after the first).
-        result = run_clients(port, checkpoint, "act", 1, args.seconds, 2, gripper_pixel=False)
+        result = run_clients(port, checkpoint, "act", 1, args, fps=100, chunk=2, gripper_pixel=False)
     finally:
         server.stop(0)
     return result | {"params_m": params / 1e6}
@@ -287,7 +299,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=12.0, help="measured seconds per configuration")
     parser.add_argument("--clients", default="1,2,4,8", help="concurrent robots per configuration")
     parser.add_argument("--formats", default="openvla,emma_x")
-    parser.add_argument("--window-ms", type=float, default=20.0, help="emma-serve --batch-window-ms")
+    parser.add_argument("--window-ms", type=float, default=None, help="emma-serve --batch-window-ms")
+    parser.add_argument(
+        "--client-fps", type=int, default=20, help="the robots' control rate (see the docstring)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-record", action="store_true", help="print only; leave docs/benchmarks.md alone")
     args = parser.parse_args()
@@ -297,34 +312,39 @@ def main() -> None:
         lerobot = bench_lerobot(Path(folder), args)
     print("lerobot", lerobot)
     if not args.no_record:
-        publish("bench_serve", report(rows, lerobot, args))
+        publish(report(rows, lerobot, args), "bench_serve")
 
 
 def report(rows: list[dict], lerobot: dict, args: argparse.Namespace) -> str:
+    window = "one control period" if args.window_ms is None else f"{args.window_ms:g} ms"
     lines = [
+        "## Serving several robots (`scripts/bench_serve.py`)",
+        "",
         f"`python scripts/bench_serve.py --seconds {args.seconds:g}` ({dt.date.today()}, {machine()}, "
         f"device {args.device}, tiny backbone, float32; server and clients in one process on loopback, one "
-        f"action per chunk, `--batch-window-ms {args.window_ms:g}`).",
+        f"action per chunk, emma-serve's `--fps` = the robots', batch window "
+        f"{window}). Latency: from an observation's capture to its action's arrival at the client. "
+        "Ratios are against one robot alone with an uncapped (100 Hz) control loop, each format's first row.",
         "",
-        "| format | robots | actions/s | vs 1 robot | step p50 ms | step p95 ms | p95 vs 1 robot "
+        "| format | robots | client Hz | actions/s | vs 1 robot | latency p50 ms | p95 ms | p95 vs 1 robot "
         "| mean batch | bare policy step at this batch vs batch 1 (ceiling) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for fmt in dict.fromkeys(r["format"] for r in rows):
         mine = [r for r in rows if r["format"] == fmt]
         one = mine[0]
         for r in mine:
             lines.append(
-                f"| {fmt} | {r['clients']} | {r['actions_s']:.1f} | {r['actions_s'] / one['actions_s']:.2f}x "
-                f"| {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | {r['p95_ms'] / one['p95_ms']:.2f}x "
-                f"| {r['mean_batch']:.2f} | {r['ceiling']:.2f}x |"
+                f"| {fmt} | {r['clients']} | {r['fps']} | {r['actions_s']:.1f} "
+                f"| {r['actions_s'] / one['actions_s']:.2f}x | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} "
+                f"| {r['p95_ms'] / one['p95_ms']:.2f}x | {r['mean_batch']:.2f} | {r['ceiling']:.2f}x |"
             )
     lines += [
         "",
         f"LeRobot 0.6.1's own `PolicyServer` (one robot at a time) with ACT ({lerobot['params_m']:.0f} M "
-        f"parameters, random init), one robot, 2-action chunks (its timestamps drop the first action of "
-        f"every later chunk): {lerobot['actions_s']:.1f} actions/s, step p50 {lerobot['p50_ms']:.0f} ms, "
-        f"p95 {lerobot['p95_ms']:.0f} ms.",
+        f"parameters, random init), one robot at 100 Hz, 2-action chunks (its timestamps drop the first "
+        f"action of every later chunk): {lerobot['actions_s']:.1f} actions/s, latency p50 "
+        f"{lerobot['p50_ms']:.0f} ms, p95 {lerobot['p95_ms']:.0f} ms.",
     ]
     return "\n".join(lines)
 

@@ -37,7 +37,12 @@ def parse_args(argv: list[str] | None = None) -> ServeConfig:
     add("--allow", default=",".join(LOOPBACK), help="comma-separated client networks allowed (CIDR)")
     add("--max-clients", type=int, default=8, help="robots served at once")
     add("--max-batch", type=int, default=8, help="observations per forward pass")
-    add("--batch-window-ms", type=float, default=20.0, help="how long a batch waits for the other robots")
+    add(
+        "--batch-window-ms",
+        type=float,
+        default=None,
+        help="how long a batch waits for the other stepping robots (default: one control period, 1000/fps)",
+    )
     add("--max-message-mb", type=float, default=32.0, help="largest observation message accepted")
     add(
         "--fps",

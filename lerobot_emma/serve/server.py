@@ -10,7 +10,8 @@ LeRobot's `RobotClient` works against it unchanged. What differs from LeRobot's 
 - One `Session` per client (gRPC peer), each with its own policy `RowState` (kept reasoning, queue,
   staleness, background stream): `Ready` starts that client's episode alone.
 - One `Batcher` thread runs every forward pass: the observations that arrive together (within
-  `batch_window_ms` of the first, from the clients that are stepping) go through one preprocessor call and
+  `batch_window_ms` of the first, by default one control period, from the clients that are stepping) go
+  through one preprocessor call and
   one `predict_action_chunk`, each row with its client's state (`EmmaPolicy.bind_rows`).
 - Chunk timesteps: LeRobot's client drops actions at or before the last one it executed, and its
   observation carries that step t. LeRobot's server stamps a chunk t, t+1, ..., so the first action of
@@ -31,6 +32,7 @@ import time
 from collections.abc import Callable
 from concurrent import futures
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -75,7 +77,10 @@ class ServeConfig:
     allow: tuple[str, ...] = LOOPBACK  # client networks allowed (CIDR)
     max_clients: int = 8
     max_batch: int = 8  # observations per forward pass
-    batch_window_ms: float = 20.0  # how long a batch waits for the other stepping clients
+    # How long a batch waits for the other stepping clients; None: one control period (1000 / fps). A
+    # stepping robot sends its next observation within one control tick of receiving its actions, so a
+    # period gathers them all into one batch; a lone robot never waits (module docstring).
+    batch_window_ms: float | None = None
     max_message_mb: float = 32.0
     fps: float = 5.0  # the robots' control rate: spaces a chunk's timestamps
     obs_queue_timeout: float = 2.0  # how long GetActions waits for a chunk before answering Empty
@@ -94,7 +99,16 @@ class ServeConfig:
             )
         if min(self.max_clients, self.max_batch, self.workers) < 1 or self.max_message_mb <= 0:
             raise ValueError("max_clients, max_batch, workers and max_message_mb must be positive")
-        self.networks = [ipaddress.ip_network(net, strict=False) for net in self.allow]
+        _ = self.networks  # a malformed network fails here, not on the first client
+
+    @property
+    def batch_window_s(self) -> float:
+        return (1 / self.fps) if self.batch_window_ms is None else self.batch_window_ms / 1000
+
+    @cached_property
+    def networks(self) -> list[ipaddress.IPv4Network | ipaddress.IPv6Network]:
+        """`allow` parsed."""
+        return [ipaddress.ip_network(net, strict=False) for net in self.allow]
 
 
 # --------------------------------------------------------------------------------------------- policy
@@ -263,7 +277,7 @@ class Batcher(threading.Thread):
                 self.lock.wait()
             if self.stopped:
                 return None
-            deadline = time.monotonic() + self.config.batch_window_ms / 1000
+            deadline = time.monotonic() + self.config.batch_window_s
             while (left := deadline - time.monotonic()) > 0 and not self._all_in():
                 self.lock.wait(left)
             return self._waiting()[: self.config.max_batch]
@@ -370,7 +384,7 @@ class EmmaPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
         peer = self._admitted(context)
         session = self._session(context, peer)
         try:
-            data = self._receive(request_iterator)
+            data = self._receive(request_iterator, context)
             observation = decode(data, TimedObservation, peer)
             if session.spec is None:
                 raise Refused(
@@ -441,11 +455,18 @@ class EmmaPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
                 "the server, not the client, chooses the checkpoint",
             )
 
-    def _receive(self, request_iterator: Any) -> bytes:
+    def _receive(self, request_iterator: Any, context: grpc.ServicerContext) -> bytes:
+        """The message's bytes; a client that went away mid-message is CANCELLED (gRPC either raises or
+        just ends its stream then), a stream that ends otherwise before TRANSFER_END is truncated."""
+        broke_off = Refused(grpc.StatusCode.CANCELLED, "the client broke off the message mid-stream")
         try:
             return receive_chunks(request_iterator, int(self.config.max_message_mb * 2**20))
         except grpc.RpcError:
-            raise Refused(grpc.StatusCode.CANCELLED, "the client broke off the message mid-stream") from None
+            raise broke_off from None
+        except Refused:
+            if not context.is_active():
+                raise broke_off from None
+            raise
 
     def _refuse(
         self, context: grpc.ServicerContext, peer: str, refusal: Refused, keep: bool = False

@@ -9,6 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot.async_inference.helpers import (
+    RemotePolicyConfig,
+    TimedObservation,
+    map_robot_keys_to_lerobot_features,
+)
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
@@ -25,6 +30,8 @@ from lerobot_emma import schema
 from lerobot_emma.envs.simpler_bridge import GRIPPER_PX_KEY
 from lerobot_emma.policy import refresh
 from lerobot_emma.policy.modeling_emma import EmmaPolicy
+from lerobot_emma.serve.server import ServeConfig, ServedPolicy
+from lerobot_emma.serve.wire import check_instructions
 
 STEPS = 5
 KEPT_IDS = 10  # of a kept reasoning (`kept_reasoning`)
@@ -126,3 +133,20 @@ def test_a_new_ready_restarts_that_client_alone(checkpoint: Path):
         first, _ = drive(server.port, checkpoint, ScriptedRobotConfig(seed=7), STEPS)
         second, _ = drive(server.port, checkpoint, ScriptedRobotConfig(seed=7), STEPS)
     np.testing.assert_array_equal(np.stack(first.actions[:STEPS]), np.stack(second.actions[:STEPS]))
+
+
+@pytest.mark.parametrize(("source", "expected"), [("detector", [0.25, 0.75]), ("none", [float("nan")] * 2)])
+def test_the_gripper_pixel_comes_from_the_server_when_the_robot_has_none(checkpoint: Path, source, expected):
+    """`--gripper-pixel=detector|none`: a robot that reports no gripper_px.x/y is served, and the prompt's
+    pixel is the detector's (here a stand-in for OWLv2 + SAM) or none."""
+    config = ServeConfig(policy_path=str(checkpoint), gripper_pixel=source)
+    loaded = ServedPolicy.load(ServeConfig(policy_path=str(checkpoint), gripper_pixel="none"))
+    locate = (lambda frame: (0.25, 0.75)) if source == "detector" else loaded.locate_gripper
+    served = ServedPolicy(loaded.policy, loaded.preprocessor, loaded.postprocessor, locate)
+    robot = ScriptedRobot(ScriptedRobotConfig(gripper_pixel=False))
+    features = map_robot_keys_to_lerobot_features(robot)
+    spec = check_instructions(RemotePolicyConfig("emma", config.policy_path, features, 1), served.needs)
+    assert spec.gripper_names == ()
+    raw = robot.get_observation() | {"task": TASKS[0]}
+    batch = served._batch([(spec, TimedObservation(0.0, 0, raw))])
+    np.testing.assert_array_equal(batch[schema.GRIPPER_PX].numpy(), [expected])

@@ -196,7 +196,9 @@ def test_a_client_that_disconnects_mid_stream_is_dropped(checkpoint: Path):
         deadline = time.monotonic() + 10
         while not server.service.refusals and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert [code for _, code, _ in server.service.refusals] == [grpc.StatusCode.CANCELLED]
+        # CANCELLED where gRPC lets the server see the cancel; else its stream just ends: truncated
+        [(_, code, reason)] = server.service.refusals
+        assert code is grpc.StatusCode.CANCELLED or "truncated" in reason, (code, reason)
         assert len(server.service.sessions) == 0
         still_serves(server.port, checkpoint)
 
