@@ -11,8 +11,8 @@ LeRobot's `RobotClient` works against it unchanged. What differs from LeRobot's 
   staleness, background stream): `Ready` starts that client's episode alone.
 - One `Batcher` thread runs every forward pass: the observations that arrive together (within
   `batch_window_ms` of the first, by default one control period, from the clients that are stepping) go
-  through one preprocessor call and
-  one `predict_action_chunk`, each row with its client's state (`EmmaPolicy.bind_rows`).
+  through one preprocessor call and one `predict_action_chunk`, each row with its client's state
+  (`EmmaPolicy.bind_rows`).
 - Chunk timesteps: LeRobot's client drops actions at or before the last one it executed, and its
   observation carries that step t. LeRobot's server stamps a chunk t, t+1, ..., so the first action of
   every later chunk is dropped (and a one-action chunk never executes). Here a session's first chunk starts
@@ -29,6 +29,7 @@ import logging
 import pickle
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent import futures
 from dataclasses import dataclass, field
@@ -57,12 +58,15 @@ from lerobot_emma.serve.wire import (
     check_instructions,
     check_observation,
     decode,
+    peer_address,
     receive_chunks,
 )
+from lerobot_emma.utils.images import squash
 
 logger = logging.getLogger(__name__)
 GRIPPER_PIXEL_SOURCES = ("robot", "detector", "none")
 LOOPBACK = ("127.0.0.0/8", "::1/128")
+REFUSALS_KEPT = 100
 
 
 @dataclass
@@ -189,19 +193,17 @@ class ServedPolicy:
         return batch
 
     def _image(self, frame: np.ndarray) -> Tensor:
-        image = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).contiguous().float() / 255
-        if tuple(image.shape[-2:]) != self.image_hw:  # another camera size than the policy was trained on
-            image = torch.nn.functional.interpolate(
-                image[None], size=self.image_hw, mode="bilinear", antialias=True, align_corners=False
-            )[0].clamp(0, 1)
-        return image
+        """(3, H, W) float in [0, 1]; a frame of another size than the policy's is squashed to it as Bridge's
+        frames were (`utils.images.squash`)."""
+        frame = np.ascontiguousarray(squash(frame, *self.image_hw))
+        return torch.from_numpy(frame).permute(2, 0, 1).contiguous().float() / 255
 
     def _gripper_pixel(self, spec: ClientSpec, raw: dict[str, Any], frame: np.ndarray) -> tuple[float, float]:
+        """The robot's values where it reports them (`check_instructions` makes sure it does when there is
+        no locator), else the server's locator on the frame."""
         if spec.gripper_names:
             return tuple(float(raw[name]) for name in spec.gripper_names)
-        if self.locate_gripper is not None:
-            return self.locate_gripper(frame)
-        return (float("nan"), float("nan"))
+        return self.locate_gripper(frame)
 
 
 def _gripper_locator(source: str) -> Callable[[np.ndarray], tuple[float, float]] | None:
@@ -317,9 +319,8 @@ class Batcher(threading.Thread):
                 session.last_step = time.monotonic()
             self.lock.notify_all()
         logger.debug(
-            "emma-serve: batched %d observation(s) from %d client(s) in %.0f ms (batch %d)",
+            "emma-serve: batched %d client(s) in %.0f ms (batch %d)",
             len(sessions),
-            len({s.peer for s in sessions}),
             1000 * self.last_batch_s,
             self.batches,
         )
@@ -346,7 +347,9 @@ class EmmaPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
         self.served, self.config = served, config
         self.sessions: dict[str, Session] = {}
         self.batcher = Batcher(served, config, self.sessions)
-        self.refusals: list[tuple[str, grpc.StatusCode, str]] = []  # (peer, code, reason), for tests and logs
+        # (peer, code, reason) of the latest refusals, for tests and inspection; bounded, as refusals are
+        # what a hostile client can make without end
+        self.refusals: deque[tuple[str, grpc.StatusCode, str]] = deque(maxlen=REFUSALS_KEPT)
 
     def Ready(self, request: Any, context: grpc.ServicerContext) -> Any:
         peer = self._admitted(context)
@@ -414,17 +417,14 @@ class EmmaPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
     def _admitted(self, context: grpc.ServicerContext) -> str:
         """The client's peer id, if its address is in `allow` (unix sockets are local: always)."""
         peer = context.peer()
-        kind, _, rest = peer.partition(":")
-        if kind in ("ipv4", "ipv6"):
-            host = rest.rsplit(":", 1)[0].strip("[]")
-            address = ipaddress.ip_address(host)
-            if not any(address in network for network in self.config.networks):
-                self._refuse(
-                    context,
-                    peer,
-                    Refused(grpc.StatusCode.PERMISSION_DENIED, f"client address {host} is not in --allow"),
-                    keep=True,
-                )
+        address = peer_address(peer)
+        if address is not None and not any(address in network for network in self.config.networks):
+            self._refuse(
+                context,
+                peer,
+                Refused(grpc.StatusCode.PERMISSION_DENIED, f"client address {address} is not in --allow"),
+                keep=True,
+            )
         return peer
 
     def _session(self, context: grpc.ServicerContext, peer: str) -> Session:

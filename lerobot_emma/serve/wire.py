@@ -20,7 +20,9 @@ import math
 import pickle
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from ipaddress import IPv4Address, IPv6Address, ip_address
 from typing import Any
+from urllib.parse import unquote
 
 import grpc
 import numpy as np
@@ -71,6 +73,15 @@ def receive_chunks(messages: Iterable[Any], limit_bytes: int) -> bytes:
     raise Refused(
         grpc.StatusCode.INVALID_ARGUMENT, f"truncated message: the stream ended after {buffer.tell()} bytes"
     )
+
+
+def peer_address(peer: str) -> IPv4Address | IPv6Address | None:
+    """The IP address of a gRPC peer (`ipv4:127.0.0.1:5000`, `ipv6:%5B::1%5D:5000`, gRPC URL-quotes the
+    brackets); None for a unix socket, which is local."""
+    kind, _, rest = peer.partition(":")
+    if kind not in ("ipv4", "ipv6"):
+        return None
+    return ip_address(unquote(rest).rsplit(":", 1)[0].strip("[]"))
 
 
 def decode(data: bytes, expected: type, peer: str) -> Any:

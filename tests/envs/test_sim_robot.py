@@ -77,6 +77,6 @@ def test_robot_client_through_emma_serve_takes_lerobot_eval_s_actions(sim_ready,
     assert expected.shape == (STEPS, 7)
     with running_server(tiny_checkpoint) as server:
         robot, _ = drive(server.port, tiny_checkpoint, config, STEPS, task="put carrot on plate")
-        assert server.service.refusals == []
+        assert list(server.service.refusals) == []
     np.testing.assert_array_equal(np.stack(robot.actions[:STEPS]).astype(np.float32), expected)
     assert robot.episodes[0].episode == SEED and robot.episodes[0].steps == STEPS

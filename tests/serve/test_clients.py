@@ -81,7 +81,7 @@ def drive_all(port: int, checkpoint: Path, seeds: list[int]) -> list[np.ndarray]
 def test_one_client_gets_the_actions_the_policy_takes_in_process(checkpoint: Path):
     with running_server(checkpoint) as server:
         robot, _ = drive(server.port, checkpoint, ScriptedRobotConfig(seed=0), STEPS)
-        assert server.service.refusals == []
+        assert list(server.service.refusals) == []
     np.testing.assert_array_equal(
         np.stack(robot.actions[:STEPS]), reference_actions(checkpoint, 0, TASKS[0], [])
     )

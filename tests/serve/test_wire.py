@@ -6,6 +6,7 @@ import collections
 import pickle
 import re
 from dataclasses import dataclass
+from ipaddress import ip_address
 
 import grpc
 import pytest
@@ -14,7 +15,14 @@ from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.transport import services_pb2
 
 from lerobot_emma.serve.server import stamp_chunk
-from lerobot_emma.serve.wire import PolicyNeeds, Refused, check_instructions, decode, receive_chunks
+from lerobot_emma.serve.wire import (
+    PolicyNeeds,
+    Refused,
+    check_instructions,
+    decode,
+    peer_address,
+    receive_chunks,
+)
 from lerobot_emma.utils.safe_pickle import allowing
 
 State = services_pb2.TransferState
@@ -51,6 +59,19 @@ def test_chunks_are_joined_and_checked():
                 iter(messages), limit_bytes=4 if code is grpc.StatusCode.RESOURCE_EXHAUSTED else 99
             )
         assert caught.value.code == code
+
+
+@pytest.mark.parametrize(
+    ("peer", "address"),
+    [
+        ("ipv4:127.0.0.1:48350", ip_address("127.0.0.1")),
+        ("ipv6:%5B::1%5D:48350", ip_address("::1")),  # as grpc 1.86 writes an IPv6 peer
+        ("ipv6:[fe80::1]:9", ip_address("fe80::1")),
+        ("unix:/tmp/emma.sock", None),
+    ],
+)
+def test_the_peer_address_is_read_from_grpc_s_peer_string(peer: str, address):
+    assert peer_address(peer) == address
 
 
 def test_decode_takes_only_the_expected_protocol_class():
