@@ -180,6 +180,20 @@ class EmmaConfig(PreTrainedConfig):
     # (OpenVLA's recipe). Fitted tokens then stop drowning the few hard ones; measured in the sim study
     # (docs/simulation.md, item 20), whose default no longer needs it once the labels were fixed (item 21).
     focal_gamma: float = 0.0
+    # Training only: act on reasoning written for an earlier frame (`policy/stale_reasoning.py`), as the
+    # refresh modes do at inference (`every_n_steps` reuses the high level up to N - 1 steps old,
+    # `background` all of it ~24-48 steps old, and acts after the action marker alone before its first
+    # answer). With this probability a sample's reasoning is the one of the frame k steps back (k uniform
+    # in 1..`stale_reasoning_max_steps`), kept as a reuse of a scope drawn from `stale_reasoning_scopes`
+    # keeps it and fed as input, its labels masked; the rest (`high_level`: MOVEMENT and the actions;
+    # `all_reasoning`: the actions) is this frame's own target. Before the episode's first frame an
+    # `all_reasoning` sample keeps the action marker alone. 0 (either) = off: every sample fresh, as before.
+    # Applied by the preprocessor `lerobot-train` builds for `--policy.type=emma`, from the training
+    # dataset's frames; one loaded from a checkpoint (`--policy.path`, `emma-export-base` folders) is handed
+    # no dataset, and training refuses it (internal LoRA, `--policy.lora_rank`, is the adapter path here).
+    stale_reasoning_prob: float = 0.0
+    stale_reasoning_max_steps: int = 0
+    stale_reasoning_scopes: list[str] = field(default_factory=lambda: list(REUSE_SCOPES))
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256
     # Parameter dtype of the backbone; `lerobot-train` maps it to accelerate's mixed precision.
@@ -299,6 +313,7 @@ class EmmaConfig(PreTrainedConfig):
                 "need action_input_noise_bins >= 0 and 0 <= action_input_noise_prob <= 1, got "
                 f"{self.action_input_noise_bins} and {self.action_input_noise_prob}"
             )
+        self._validate_stale_reasoning()
         if self.max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {self.max_new_tokens}")
         if (
@@ -325,6 +340,25 @@ class EmmaConfig(PreTrainedConfig):
                 setattr(self, name, value)
             elif current != value:
                 logger.warning("--policy.%s=%r overrides preset %s's %r", name, current, self.preset, value)
+
+    def _validate_stale_reasoning(self) -> None:
+        if not 0 <= self.stale_reasoning_prob <= 1 or self.stale_reasoning_max_steps < 0:
+            raise ValueError(
+                "need 0 <= stale_reasoning_prob <= 1 and stale_reasoning_max_steps >= 0, got "
+                f"{self.stale_reasoning_prob} and {self.stale_reasoning_max_steps}"
+            )
+        unknown = [s for s in self.stale_reasoning_scopes if s not in REUSE_SCOPES]
+        if unknown or not self.stale_reasoning_scopes:
+            raise ValueError(
+                f"stale_reasoning_scopes must be one or more of {REUSE_SCOPES}, "
+                f"got {self.stale_reasoning_scopes}"
+            )
+        if self.stale_reasoning_on and self.cot_format == "openvla":
+            raise ValueError("stale_reasoning_prob needs a reasoning format: cot_format='openvla' has none")
+
+    @property
+    def stale_reasoning_on(self) -> bool:
+        return bool(self.stale_reasoning_prob and self.stale_reasoning_max_steps)
 
     def _validate_lora(self) -> None:
         if self.lora_rank < 0:

@@ -57,6 +57,7 @@ from lerobot_emma.policy.processor_emma import (
     LABELS,
     PIXEL_VALUES,
     PROMPT_LENGTH,
+    REUSED_LENGTH,
     backbone_config,
     cached_tokenizer,
     pixel_on_grid,
@@ -351,6 +352,14 @@ class EmmaPolicy(PreTrainedPolicy):
         """
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        if self.training and self.config.stale_reasoning_on and REUSED_LENGTH not in batch:
+            raise ValueError(
+                "stale_reasoning_prob is set but the batch's preprocessor applies none: it reads the "
+                "training dataset's frames, which LeRobot hands to a preprocessor built for "
+                "--policy.type=emma, not to one loaded from a checkpoint (--policy.path, emma-export-base "
+                "folders included). Train with --policy.type=emma --policy.backbone=... (internal LoRA: "
+                "--policy.lora_rank)."
+            )
         labels, action_mask = batch[LABELS], batch[ACTION_MASK]
         # Layout [BOS, P patches, text 1..L-1]: text token t + 1 is predicted at position P + t, and
         # token 1 from the last patch, so positions P .. P + L - 2 predict labels[:, 1:].

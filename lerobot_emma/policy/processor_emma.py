@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -51,6 +51,8 @@ from lerobot_emma.policy.action_steps import (
     EmmaStashGripperStep,
 )
 from lerobot_emma.policy.configuration_emma import TINY_BACKBONE, EmmaConfig
+from lerobot_emma.policy.refresh import reasoning_prefix
+from lerobot_emma.policy.stale_reasoning import NO_REASONING, ReasoningHistory, StaleReasoning
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import (
     EMMA_GRID,
@@ -68,7 +70,7 @@ from lerobot_emma.reasoning.prompts import (
     openvla_prompt_ids,
     pure_prompt,
 )
-from lerobot_emma.reasoning.targets import build_target
+from lerobot_emma.reasoning.targets import action_prefix_ids, build_target
 
 RELEASE_FRAME = 256  # the release's detector finds the gripper in 256 x 256 frames ...
 NOT_FOUND = (-1, -1)  # ... and returns this pixel when it does not find it
@@ -79,6 +81,8 @@ ATTENTION_MASK = "observation.emma.attention_mask"
 LABELS = "observation.emma.labels"
 ACTION_MASK = "observation.emma.action_mask"
 PROMPT_LENGTH = "observation.emma.prompt_length"
+# Training with stale reasoning (`stale_reasoning.py`): per row, the target ids fed as input only.
+REUSED_LENGTH = "observation.emma.reused_length"
 ACTION_DIM = 7
 
 
@@ -127,6 +131,16 @@ def _as_list(value: Any, batch: int) -> list[Any]:
     return items if len(items) == batch else [value] * batch
 
 
+def _frame_indices(index: Any, batch: int) -> list[int]:
+    """The batch's absolute frame indices (LeRobot's `index` column), one per row."""
+    if index is None:
+        raise KeyError("stale reasoning needs each training frame's `index` (LeRobot's batches carry it)")
+    values = torch.as_tensor(index).reshape(-1).tolist()
+    if len(values) != batch:
+        raise ValueError(f"`index` holds {len(values)} frame indices for a batch of {batch}")
+    return [int(v) for v in values]
+
+
 def _action_chunks(action: torch.Tensor, is_pad: torch.Tensor | None, batch: int) -> list[torch.Tensor]:
     """Per row, its (K, 7) actions without the padded ones past the episode's end (the first is real)."""
     chunks = torch.as_tensor(action).reshape(batch, -1, ACTION_DIM)
@@ -159,6 +173,24 @@ def _ecot_fields(row: dict[str, Any], bins: list[list[int]]) -> CotFields:
     )
 
 
+def _row_fields(columns: dict[str, Any]) -> dict[str, Any]:
+    """An earlier frame's reasoning columns (`ReasoningHistory.earlier`) under a row's names and as
+    `EmmaPackInputsStep._rows` cleans them."""
+    named = {
+        schema.SUBTASK: "subtask",
+        schema.REASON: "reason",
+        schema.MOTION_PLAN: "motion",
+        schema.LOOKAHEAD_GRIPPER_PX: "lookahead",
+        schema.VERBATIM_REASONING: "verbatim_reasoning",
+    }
+    fields = {named.get(column, column): value for column, value in columns.items()}
+    if "lookahead" in fields:
+        fields["lookahead"] = pixel_on_grid(fields["lookahead"])
+    if "verbatim_reasoning" in fields:
+        fields["verbatim_reasoning"] = str(fields["verbatim_reasoning"] or "")
+    return fields
+
+
 @ProcessorStepRegistry.register(name="emma_pack_inputs")
 @dataclass
 class EmmaPackInputsStep(ProcessorStep):
@@ -167,7 +199,9 @@ class EmmaPackInputsStep(ProcessorStep):
     Output (added to the observation): pixel values [B, C, 224, 224], input ids / attention mask / labels /
     action mask [B, L] right-padded, and the prompt length per row. Labels are -100 on the pads and, unless
     `label_mask` keeps it as the format's authors did (ECoT's `release`), on the prompt. Only plain values
-    are serialised; the tokenizer is loaded from `tokenizer_path`.
+    are serialised; the tokenizer is loaded from `tokenizer_path`. `stale` (training only, never saved:
+    `make_emma_pre_post_processors` attaches it from the training dataset) makes some rows act on an
+    earlier frame's reasoning, fed as input only (`stale_reasoning.py`; their count in `REUSED_LENGTH`).
     """
 
     tokenizer_path: str = ""
@@ -182,9 +216,10 @@ class EmmaPackInputsStep(ProcessorStep):
     image_resize_strategy: str = "resize-naive"
     n_action_bins: int = 256
     image_transform: str = "none"
+    stale: StaleReasoning | None = field(default=None, repr=False)
 
     def get_config(self) -> dict[str, Any]:
-        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+        return {name: getattr(self, name) for name in self.__dataclass_fields__ if name != "stale"}
 
     @property
     def tokenizer(self) -> Any:
@@ -245,6 +280,38 @@ class EmmaPackInputsStep(ProcessorStep):
         target = build_target(self.tokenizer, fields, self.cot_format, ablations, self.action_tokenizer)
         return target.ids, target.action_positions
 
+    def stale_target(
+        self,
+        stale: StaleReasoning,
+        row: dict[str, Any],
+        index: int,
+        actions: torch.Tensor,
+        ids: list[int],
+        positions: list[int],
+    ) -> tuple[list[int], list[int], int]:
+        """The row's target as a reuse of the reasoning of a frame k steps back would make it (the module
+        docstring of `stale_reasoning`): (ids, action positions, how many leading ids are input only).
+        A fresh draw, or a scope that keeps nothing, leaves the target as it is (0 input-only ids)."""
+        steps, scope = stale.draw()
+        if not steps:
+            return ids, positions, 0
+        cut = len(self.kept(ids, scope))
+        if not cut:
+            return ids, positions, 0
+        earlier = stale.history.earlier(index, steps, clamp=scope == "high_level")
+        if earlier is NO_REASONING:
+            prefix = action_prefix_ids(self.tokenizer, self.cot_format)
+        else:
+            prefix = self.kept(self.target({**row, **_row_fields(earlier)}, actions)[0], scope)
+        if not prefix:
+            return ids, positions, 0
+        shift = len(prefix) - cut
+        return [*prefix, *ids[cut:]], [p + shift for p in positions], len(prefix)
+
+    def kept(self, ids: list[int], scope: str) -> list[int]:
+        """What a reuse of `scope` keeps of target ids: inference's own cut (`refresh.reasoning_prefix`)."""
+        return reasoning_prefix(ids, self.tokenizer, self.action_tokenizer, self.cot_format, scope)
+
     def _verbatim_head(self, row: dict[str, Any]) -> str | None:
         """A release's answer the columns cannot render, trained as it is (only without ablations: its
         blocks are not known apart)."""
@@ -262,12 +329,20 @@ class EmmaPackInputsStep(ProcessorStep):
         batch = images.shape[0]
         rows = self._rows(observation, data, batch)
         chunks = None if action is None else _action_chunks(action, data.get("action_is_pad"), batch)
+        stale = self.stale if chunks is not None else None
+        indices = _frame_indices(data.get("index"), batch) if stale else [None] * batch
         sequences = []
         for b, row in enumerate(rows):
             prompt = self.prompt_ids(row["task"], row["gripper"], row["verbatim_prompt"])
-            ids, positions = ([], []) if chunks is None else self.target(row, chunks[b])
-            sequences.append((prompt, ids, positions))
+            ids, positions, reused = [], [], 0
+            if chunks is not None:
+                ids, positions = self.target(row, chunks[b])
+            if stale:
+                ids, positions, reused = self.stale_target(stale, row, indices[b], chunks[b], ids, positions)
+            sequences.append((prompt, ids, positions, reused))
         observation.update(self._pad(sequences))
+        if stale:
+            observation[REUSED_LENGTH] = torch.tensor([s[3] for s in sequences], dtype=torch.long)
         observation[PIXEL_VALUES] = preprocess_images(
             self._camera_images(images), self.vision_backbone_id, self.image_resize_strategy
         )
@@ -297,32 +372,37 @@ class EmmaPackInputsStep(ProcessorStep):
             "verbatim_reasoning": _as_list(observation.get(schema.VERBATIM_REASONING), batch),
             **{column: _as_list(observation.get(column), batch) for column in schema.ECOT_COLUMNS},
         }
-        rows = [{name: values[b] for name, values in columns.items()} for b in range(batch)]
-        for row in rows:
-            for name in ("task", "policy_bins", "verbatim_prompt", "verbatim_reasoning"):
-                row[name] = str(row[name] or "")
-            row["gripper"], row["lookahead"] = pixel_on_grid(row["gripper"]), pixel_on_grid(row["lookahead"])
-        return rows
+        return [self._clean({name: values[b] for name, values in columns.items()}) for b in range(batch)]
 
-    def _pad(self, sequences: list[tuple[list[int], list[int], list[int]]]) -> dict[str, torch.Tensor]:
+    @staticmethod
+    def _clean(row: dict[str, Any]) -> dict[str, Any]:
+        """A row's raw column values as `target` reads them: strings, pixels on the prompt's grid."""
+        for name in ("task", "policy_bins", "verbatim_prompt", "verbatim_reasoning"):
+            row[name] = str(row[name] or "")
+        row["gripper"], row["lookahead"] = pixel_on_grid(row["gripper"]), pixel_on_grid(row["lookahead"])
+        return row
+
+    def _pad(self, sequences: list[tuple[list[int], list[int], list[int], int]]) -> dict[str, torch.Tensor]:
         """[prompt + target] right-padded, labels -100 on the pads (and the prompt unless it is in the
-        loss), action mask on action ids."""
-        length = max(len(p) + len(t) for p, t, _ in sequences)
+        loss) and on the target's first `reused` ids (stale reasoning: input only), action mask on action
+        ids."""
+        length = max(len(p) + len(t) for p, t, _, _ in sequences)
         batch = len(sequences)
         input_ids = torch.full((batch, length), self.tokenizer.pad_token_id, dtype=torch.long)
         attention = torch.zeros((batch, length), dtype=torch.long)
         labels = torch.full((batch, length), IGNORE_INDEX, dtype=torch.long)
         action_mask = torch.zeros((batch, length), dtype=torch.bool)
         first_label = 0 if prompt_in_loss(self.cot_format, self.label_mask) else None
-        for b, (prompt, target, positions) in enumerate(sequences):
+        for b, (prompt, target, positions, reused) in enumerate(sequences):
             row = prompt + target
             input_ids[b, : len(row)] = torch.tensor(row)
             attention[b, : len(row)] = 1
             if target:  # at inference there is nothing to learn
                 start = len(prompt) if first_label is None else first_label
                 labels[b, start : len(row)] = torch.tensor(row[start:], dtype=torch.long)
+                labels[b, len(prompt) : len(prompt) + reused] = IGNORE_INDEX
             action_mask[b, [len(prompt) + p for p in positions]] = True
-        prompt_length = torch.tensor([len(p) for p, _, _ in sequences], dtype=torch.long)
+        prompt_length = torch.tensor([len(p) for p, _, _, _ in sequences], dtype=torch.long)
         return {
             INPUT_IDS: input_ids,
             ATTENTION_MASK: attention,
@@ -340,14 +420,27 @@ class EmmaPackInputsStep(ProcessorStep):
 # ----------------------------------------------------------------------------------------- factory
 
 
+def stale_reasoning(config: EmmaConfig, dataset_meta: Any | None) -> StaleReasoning | None:
+    """The stale-reasoning option with the training dataset's reasoning history; None when it is off or
+    there is no dataset (a pipeline for inference: it never sees a target)."""
+    if not config.stale_reasoning_on or dataset_meta is None:
+        return None
+    history = ReasoningHistory.from_dataset(dataset_meta.root, config.cot_format)
+    scopes = tuple(config.stale_reasoning_scopes)
+    return StaleReasoning(config.stale_reasoning_prob, config.stale_reasoning_max_steps, scopes, history)
+
+
 def make_emma_pre_post_processors(
     config: EmmaConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta: Any | None = None,
 ) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """The Emma pipelines (see the module docstring for the step order and why)."""
+    """The Emma pipelines (see the module docstring for the step order and why). `dataset_meta`, the
+    training dataset's (else the one `make_policy` left on the config, as LeRobot's GR00T processor reads
+    it), is read only for stale reasoning (`stale_reasoning_prob`)."""
     config.validate_features()
     steps = make_default_policy_processor_steps(config, dataset_stats)
     backbone = backbone_config(config)
@@ -364,6 +457,7 @@ def make_emma_pre_post_processors(
         image_resize_strategy=backbone.image_resize_strategy,
         n_action_bins=config.n_action_bins,
         image_transform=config.image_transform,
+        stale=stale_reasoning(config, dataset_meta or getattr(config, "_runtime_dataset_meta", None)),
     )
     input_steps = [
         steps.rename_observations,

@@ -5,6 +5,7 @@
     emma-sim-study --ecot                            # + the ECoT baseline
     emma-sim-study --ablations                       # + the paper's three ablations
     emma-sim-study --refresh-variants                # + Emma-X with cheaper reasoning refreshes
+    emma-sim-study --stale-reasoning                 # + Emma-X trained on stale reasoning, and the refreshes
     emma-sim-study --train-layouts 0-17 --eval-layouts 18-23
     emma-sim-study --backbone openvla/openvla-7b --lora-rank 32 --device cuda \\
         --dtype bfloat16 --batch-size 16 --lr 5e-4 --steps 10000     # a GPU run (not run on CPU machines)
@@ -30,7 +31,7 @@ from lerobot_emma.study.references import references
 from lerobot_emma.study.report import chart, table
 from lerobot_emma.study.results import pooled, read_cells, setting_id, write_cell
 from lerobot_emma.study.train import train
-from lerobot_emma.study.variants import VARIANTS, select, study_order
+from lerobot_emma.study.variants import TRAINED, select, study_order
 from lerobot_emma.utils.report import publish
 
 STAGES = stages.__doc__
@@ -72,6 +73,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--refresh-variants",
         action="store_true",
         help="also evaluate the Emma-X checkpoint with the cheaper reasoning refresh modes (about 16 min)",
+    )
+    add(
+        "--stale-reasoning",
+        action="store_true",
+        help="also train Emma-X on reasoning written for earlier frames (stale_reasoning_prob 0.5, up to "
+        "30 steps back), and evaluate it and the plain Emma-X with every-5-steps and background refresh "
+        "at their defaults",
     )
     add("--variants", default="", help="comma-separated subset of the variants to run (default: all)")
     add("--steps", type=int, default=5000, help="lerobot-train steps per variant")
@@ -188,7 +196,7 @@ def cells(args: argparse.Namespace, layout_sets: dict[str, list[int]]) -> Iterat
             ]
             yield {"variant": variant, "seed": seed, "rows": rows}
         for variant, (weights, flags) in inference.items():
-            train(study, weights, VARIANTS[weights])  # kept when it exists
+            train(study, weights, TRAINED[weights])  # kept when it exists
             fields = {"variant": variant, "seed": seed, "weights": weights}
             rows = [
                 {**fields, "layouts": s, **evaluate(study, variant, ids, weights, flags)}

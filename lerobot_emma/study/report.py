@@ -11,7 +11,7 @@ from pathlib import Path
 
 from lerobot_emma.study.common import SEGMENT_SOURCES, layouts_label
 from lerobot_emma.study.results import setting_id
-from lerobot_emma.study.variants import INFERENCE_VARIANTS
+from lerobot_emma.study.variants import INFERENCE
 from lerobot_emma.utils.report import machine
 
 
@@ -87,9 +87,7 @@ def table(
             "",
             "Evaluated on another variant's weights (inference settings only, so no training or open-loop "
             "columns): "
-            + "; ".join(
-                f"{v}: {w}'s checkpoint with {' '.join(INFERENCE_VARIANTS[v][1])}" for v, w in reused.items()
-            ),
+            + "; ".join(f"{v}: {w}'s checkpoint with {' '.join(INFERENCE[v][1])}" for v, w in reused.items()),
         ]
     lines += [
         "",

@@ -30,6 +30,7 @@ NOT_SETTING = {
     "ecot",
     "ablations",
     "refresh_variants",
+    "stale_reasoning",
     "out",
     "record",
     "docs",

@@ -26,6 +26,25 @@ INFERENCE_VARIANTS = {
         ["--policy.reasoning_refresh=every_n_steps", "--policy.reuse_scope=all_reasoning"],
     ),
 }
+# Emma-X trained on reasoning written for earlier frames (`policy/stale_reasoning.py`): half the samples act
+# on the reasoning of a frame 1-30 steps back (an episode is 20-28 steps; `background` acts before its first
+# answer, ~24 steps in, on none), and the refresh modes that reuse reasoning, at their default settings,
+# on its checkpoint and on the plain one (`--stale-reasoning`)
+STALE = {
+    "emma_x stale reasoning": [
+        "--policy.cot_format=emma_x",
+        "--policy.stale_reasoning_prob=0.5",
+        "--policy.stale_reasoning_max_steps=30",
+    ]
+}
+STALE_INFERENCE = {
+    f"{weights}{suffix}": (weights, flags)
+    for weights in ("emma_x", "emma_x stale reasoning")
+    for suffix, flags in (
+        (", every 5 steps (high level)", ["--policy.reasoning_refresh=every_n_steps"]),
+        (", background (defaults)", ["--policy.reasoning_refresh=background"]),
+    )
+}
 # ECoT (Zawalski et al. 2024), the paper's main comparison; its MOVE REASONING is the heuristic annotator's
 ECOT = {"ecot": ["--policy.cot_format=ecot"]}
 ABLATIONS = {
@@ -40,20 +59,33 @@ ABLATIONS = {
     ],
 }
 
+# every variant by name: the trained ones with their lerobot-train flags, the inference-only ones
+TRAINED = {**VARIANTS, **ECOT, **ABLATIONS, **STALE}
+INFERENCE = {**INFERENCE_VARIANTS, **STALE_INFERENCE}
+
 
 def study_order(cell: dict) -> tuple:
     """References first, then the variants as the study runs them (trained, then inference-only), each
     by seed."""
-    order = [*VARIANTS, *ECOT, *ABLATIONS, *INFERENCE_VARIANTS]
+    order = [*TRAINED, *INFERENCE]
     known = order.index(cell["variant"]) if cell["variant"] in order else len(order)
     return (cell["seed"] is not None, known, cell["seed"] or 0)
 
 
 def select(args: argparse.Namespace) -> tuple[dict[str, list[str]], dict[str, tuple[str, list[str]]]]:
-    """The trained and the inference-only variants that `--ecot`, `--ablations`, `--refresh-variants` and
-    `--variants` ask for; an unknown name in `--variants` stops with the choices."""
-    variants = {**VARIANTS, **(ECOT if args.ecot else {}), **(ABLATIONS if args.ablations else {})}
-    inference = dict(INFERENCE_VARIANTS if args.refresh_variants or args.variants else {})
+    """The trained and the inference-only variants that `--ecot`, `--ablations`, `--stale-reasoning`,
+    `--refresh-variants` and `--variants` ask for; an unknown name in `--variants` stops with the choices."""
+    stale = args.stale_reasoning or args.variants
+    variants = {
+        **VARIANTS,
+        **(ECOT if args.ecot else {}),
+        **(ABLATIONS if args.ablations else {}),
+        **(STALE if stale else {}),
+    }
+    inference = {
+        **(INFERENCE_VARIANTS if args.refresh_variants or args.variants else {}),
+        **(STALE_INFERENCE if stale else {}),
+    }
     if args.variants:
         wanted = [v.strip() for v in args.variants.split(",")]
         unknown = [v for v in wanted if v not in variants and v not in inference]

@@ -71,3 +71,18 @@ def test_lerobot_train_ecot_trains_on_the_datasets_ecot_columns(
     assert [int(step) for step, _ in LOSS.findall(log)] == [2, 4], log[-3000:]
     policy = EmmaPolicy.from_pretrained(output / "checkpoints" / "000004" / "pretrained_model")
     assert policy.config.cot_format == "ecot"
+
+
+def test_lerobot_train_with_stale_reasoning_reads_its_datasets_frames(
+    emma_dataset_root: Path, shared_dir: Path, tmp_path: Path
+):
+    """The preprocessor `lerobot-train` builds gets the dataset's frames: the policy's forward refuses a
+    batch without stale samples when the option is on, so a run that trains applied it."""
+    output = tmp_path / "train"
+    stale = ["--policy.stale_reasoning_prob=0.5", "--policy.stale_reasoning_max_steps=6"]
+    scopes = ["--policy.stale_reasoning_scopes=[all_reasoning]"]
+    flags = [*stale, *scopes, "--steps=2", "--batch_size=2", "--log_freq=1", "--save_freq=2"]
+    log = lerobot_train(emma_dataset_root, shared_dir, output, *flags)
+    assert [int(step) for step, _ in LOSS.findall(log)] == [1, 2], log[-3000:]
+    config = EmmaPolicy.from_pretrained(output / "checkpoints" / "000002" / "pretrained_model").config
+    assert (config.stale_reasoning_max_steps, config.stale_reasoning_scopes) == (6, ["all_reasoning"])

@@ -29,6 +29,12 @@ def test_flags_pick_the_variants():
     assert list(trained) == ["openvla", "emma_x"] and inference == {}
     trained, inference = select(parse_args(["--ecot", "--ablations", "--refresh-variants"]))
     assert len(trained) == 6 and len(inference) == 3
+    trained, inference = select(parse_args(["--stale-reasoning"]))
+    assert list(trained) == ["openvla", "emma_x", "emma_x stale reasoning"]
+    assert {weights for weights, _ in inference.values()} == {"emma_x", "emma_x stale reasoning"}
+    assert inference["emma_x stale reasoning, background (defaults)"][1] == [
+        "--policy.reasoning_refresh=background"
+    ]
     trained, inference = select(parse_args(["--variants=emma_x,emma_x background"]))
     assert list(trained) == ["emma_x"] and list(inference) == ["emma_x background"]
     with pytest.raises(SystemExit, match="unknown variants \\['emma_y'\\]"):
