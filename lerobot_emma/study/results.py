@@ -134,7 +134,9 @@ def wilson(successes: int, trials: int, z: float = Z_95) -> tuple[float, float]:
     denominator = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denominator
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)  # exact at the ends: centre - half is
+    high = 1.0 if successes == trials else min(1.0, centre + half)  # 0 (1) there up to float rounding
+    return low, high
 
 
 def pooled(cells: list[dict]) -> list[dict]:

@@ -15,6 +15,7 @@ def test_wilson_intervals_worked_by_hand():
     # p = k/n, d = 1 + z²/n, centre = (p + z²/2n) / d, half = z sqrt(p(1-p)/n + z²/4n²) / d; z² = 3.841459
     assert wilson(12, 24) == pytest.approx((0.314274, 0.685726), abs=1e-5)  # centre 0.5, half 0.185726
     assert wilson(0, 24) == pytest.approx((0.0, 0.137976), abs=1e-5)  # upper = z² / (n + z²)
+    assert wilson(0, 24)[0] == 0.0 and wilson(24, 24)[1] == 1.0  # exactly: a chart's whisker is >= 0
     assert wilson(24, 24) == pytest.approx((0.862024, 1.0), abs=1e-5)
     # 65/72: p 0.902778, d 1.053354, centre 0.929455 / d = 0.882377, half 0.073448 / d = 0.069728
     assert wilson(65, 72) == pytest.approx((0.812649, 0.952105), abs=1e-5)
