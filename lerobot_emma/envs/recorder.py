@@ -118,8 +118,8 @@ def perturbed_start(
 ) -> list[np.ndarray]:
     """Bridge actions that move the arm from its home pose to a random start and let it settle: x and y
     uniform in +-`offset` (metres), z in +-`offset` / 2, yaw in +-`yaw` (radians), in steps within the
-    expert's own limits, gripper open. Demos that start there show the way to every layout's object from
-    many poses, so the arm's pose in the image stops identifying the layout (the study's diagnosis)."""
+    expert's own limits, gripper open. Demos that start there show the way to the object from other poses
+    than home (`RecordConfig.shared_starts` says whether a pose is one layout's or every layout's)."""
     limits = ExpertConfig()
     move = rng.uniform(-1.0, 1.0, 4) * np.array([offset, offset, offset / 2, yaw])
     steps = max(
@@ -130,6 +130,16 @@ def perturbed_start(
     step = np.array([*move[:3] / steps, 0.0, 0.0, move[3] / steps, OPEN], dtype=np.float32)
     still = np.array([0.0] * 6 + [OPEN], dtype=np.float32)
     return [step] * steps + [still] * settle_steps
+
+
+def start_prelude(cfg: RecordConfig, seed: int, layout_count: int) -> list[np.ndarray]:
+    """The perturbed start of a repeat (`seed` >= `layout_count`), from a stream of its own (the action
+    noise's stays as it was): per demo, or per round of repeats (`shared_starts`: seed // layout_count,
+    the same for every layout's k-th repeat); [] when starts are not perturbed."""
+    if not (cfg.start_offset or cfg.start_yaw):
+        return []
+    key = seed // layout_count if cfg.shared_starts else seed
+    return perturbed_start(np.random.default_rng([key, 1]), cfg.start_offset, cfg.start_yaw)
 
 
 def rollout(
@@ -265,10 +275,15 @@ class RecordConfig:
     # Perturbed starts on a layout's repeats (seeds >= the layout count): before recording, the arm moves
     # from its home pose by a random offset, x and y uniform in +-start_offset (metres), z in
     # +-start_offset / 2, yaw in +-start_yaw (radians), and settles (`recorder.perturbed_start`). The demo
-    # then shows the way to the object from there, so a policy must read the object, not its own arm,
-    # to tell the layouts apart. 0 = off.
+    # then shows the way to the object from there. 0 = off.
     start_offset: float = 0.0
     start_yaw: float = 0.0
+    # The perturbed starts drawn per round of repeats, not per demo: every layout's k-th repeat starts from
+    # the same pose. Drawn per demo, each start pose is one layout's alone, so the arm's pose identifies the
+    # layout as well as the objects do and a policy can learn that first frame from the arm; shared, the
+    # layouts differ there only in their objects, as at the home pose (the sim study, docs/simulation.md
+    # item 24).
+    shared_starts: bool = False
     # Also write episodes the expert failed (default: skip them, reported as `unsuccessful rollout`).
     keep_failures: bool = False
     # Most steps per episode; None = the task's own limit (60, eggplant 120). The expert needs ~35.
@@ -341,6 +356,7 @@ class ExpertRecording:
             "action_noise": self.cfg.action_noise,
             "start_offset": self.cfg.start_offset,
             "start_yaw": self.cfg.start_yaw,
+            "shared_starts": self.cfg.shared_starts,
             "replayed_as": "the recorded actions" if self.replay_action is None else str(self.replay_action),
         }
         return EpisodeSource(candidates=self._candidates, settings=settings)
@@ -364,10 +380,7 @@ class ExpertRecording:
         env = self.envs[index]
         repeat = seed >= env.layout_count
         actor = ExpertActor(noise_std=self.cfg.action_noise if repeat else 0.0, noise_seed=seed)
-        prelude = []
-        if repeat and (self.cfg.start_offset or self.cfg.start_yaw):
-            rng = np.random.default_rng([seed, 1])  # its own stream: the action noise's stays as it was
-            prelude = perturbed_start(rng, self.cfg.start_offset, self.cfg.start_yaw)
+        prelude = start_prelude(self.cfg, seed, env.layout_count) if repeat else []
         result = rollout(
             env,
             actor,

@@ -52,6 +52,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add("--demos-per-layout", type=int, default=1, help="the first clean, the repeats perturbed (below)")
     add("--start-offset", type=float, default=0.0, help="the repeats start up to this far (m) off home")
     add("--start-yaw", type=float, default=0.0, help="... and turned by up to this (rad)")
+    add(
+        "--shared-starts",
+        action="store_true",
+        help="every layout's k-th repeat starts from the same perturbed pose (emma-record-expert "
+        "--shared_starts), so that only the objects tell the layouts apart there",
+    )
     add("--action-noise", type=float, default=0.0, help="DART noise std (m) on the repeats' moves")
     add(
         "--segments",

@@ -55,6 +55,7 @@ def record_flags(study: Study, root: Path) -> list[str]:
         f"--action_noise={a.action_noise}",
         f"--start_offset={a.start_offset}",
         f"--start_yaw={a.start_yaw}",
+        f"--shared_starts={str(a.shared_starts).lower()}",
         f"--dataset.segments={a.segments}",
         f"--dataset.root={root}",
         f"--dataset.repo_id={REPO_ID}",

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from lerobot_emma.envs.expert import PHASES
-from lerobot_emma.envs.recorder import ExpertActor, is_noop, perturbed_start, replay, rollout
+from lerobot_emma.envs.recorder import (
+    ExpertActor,
+    RecordConfig,
+    is_noop,
+    perturbed_start,
+    replay,
+    rollout,
+    start_prelude,
+)
 
 
 def test_expert_solves_a_carrot_layout(carrot_env):
@@ -116,3 +124,16 @@ def test_object_boxes_hold_the_carrot_where_it_is_grasped_and_on_the_plate_at_th
     assert _inside(episode.gripper_px[grasp], carrot[grasp])
     centre = (carrot[-1, :2] + carrot[-1, 2:]) / 2
     assert _inside(centre, plate[-1]) and not _inside((carrot[0, :2] + carrot[0, 2:]) / 2, plate[0])
+
+
+def test_shared_starts_give_every_layouts_kth_repeat_the_same_pose():
+    """Per demo, layout 3's and layout 7's first repeats (seeds 27, 31) start apart; shared, together,
+    and the second round elsewhere."""
+    per_demo = RecordConfig(tasks=["put_carrot_on_plate"], start_offset=0.05, start_yaw=0.3)
+    shared = RecordConfig(tasks=["put_carrot_on_plate"], start_offset=0.05, start_yaw=0.3, shared_starts=True)
+    same = lambda a, b: np.array_equal(np.array(a), np.array(b))  # noqa: E731  (n, 7) steps each
+    assert not same(start_prelude(per_demo, 27, 24), start_prelude(per_demo, 31, 24))
+    assert same(start_prelude(shared, 27, 24), start_prelude(shared, 31, 24))
+    assert not same(start_prelude(shared, 27, 24), start_prelude(shared, 51, 24))
+    assert same(start_prelude(per_demo, 27, 24), perturbed_start(np.random.default_rng([27, 1]), 0.05, 0.3))
+    assert start_prelude(RecordConfig(tasks=["put_carrot_on_plate"]), 27, 24) == []
