@@ -10,7 +10,7 @@ import textwrap
 from pathlib import Path
 
 from lerobot_emma.study.common import SEGMENT_SOURCES, layouts_label
-from lerobot_emma.study.results import setting_id
+from lerobot_emma.study.results import changed, setting_id
 from lerobot_emma.study.variants import INFERENCE
 from lerobot_emma.utils.report import machine
 
@@ -27,8 +27,13 @@ def table(
         if args.backbone == "tiny"
         else ""
     )
+    flags = " ".join(
+        f"--{key.replace('_', '-')}" + ("" if value is True else f" {value}")
+        for key, value in changed(args).items()
+        if key != "task"
+    )
     lines = [
-        "## Closed-loop study in the Bridge sim (`emma-sim-study`)",
+        f"## Closed-loop study in the Bridge sim (`emma-sim-study{' ' + flags if flags else ''}`)",
         "",
         f"- date: {dt.date.today()}; machine: {machine(args.device)}",
         f"- setting `{setting_id(args)}`, from the result cells in `results/{setting_id(args)}/` (each names "

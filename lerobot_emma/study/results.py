@@ -44,14 +44,18 @@ def setting(args: argparse.Namespace) -> dict:
     return {key: value for key, value in sorted(vars(args).items()) if key not in NOT_SETTING}
 
 
-def setting_id(args: argparse.Namespace) -> str:
-    """`<task>-<8 hex>` of the setting's flags that differ from their defaults: equal settings share a
-    folder, and a flag added later (at its default) leaves the cells recorded before it where they are."""
+def changed(args: argparse.Namespace) -> dict:
+    """The setting's flags that differ from their defaults."""
     from lerobot_emma.study.cli import parse_args  # the defaults (cli imports this module)
 
     defaults = setting(parse_args([]))
-    changed = {key: value for key, value in setting(args).items() if defaults.get(key) != value}
-    digest = hashlib.sha256(json.dumps(changed, sort_keys=True, default=str).encode()).hexdigest()
+    return {key: value for key, value in setting(args).items() if defaults.get(key) != value}
+
+
+def setting_id(args: argparse.Namespace) -> str:
+    """`<task>-<8 hex>` of the setting's flags that differ from their defaults: equal settings share a
+    folder, and a flag added later (at its default) leaves the cells recorded before it where they are."""
+    digest = hashlib.sha256(json.dumps(changed(args), sort_keys=True, default=str).encode()).hexdigest()
     return f"{args.task}-{digest[:8]}"
 
 

@@ -60,6 +60,7 @@ def test_the_report_counts_successes_and_names_failed_layouts():
         },
     ]
     text = table(args, rows, {"train": [0, 1]}, pooled([{"rows": rows}]))
+    assert text.startswith("## Closed-loop study in the Bridge sim (`emma-sim-study --train-layouts 0-1`)")
     assert "| expert | - | train | 2/2 (100%) | - | - | - | - | - |" in text
     assert "| emma_x | 1000 | train | 1/2 (50%) | 50.0% | 25.0% | 100% | 2.0 min | 2.0 |" in text
     assert "| emma_x | train | 1000 | 1/2 | 50% | 1-1 | 1/2 (50%) | 9%-91% |" in text  # Wilson 1/2
