@@ -173,22 +173,37 @@ def _ecot_fields(row: dict[str, Any], bins: list[list[int]]) -> CotFields:
     )
 
 
+# A row's name for each observation column it reads; the ECoT columns keep their own names.
+ROW_COLUMNS = {
+    "gripper": schema.GRIPPER_PX,
+    "lookahead": schema.LOOKAHEAD_GRIPPER_PX,
+    "subtask": schema.SUBTASK,
+    "reason": schema.REASON,
+    "motion": schema.MOTION_PLAN,
+    "policy_bins": schema.POLICY_BINS,
+    "verbatim_prompt": schema.VERBATIM_PROMPT,
+    "verbatim_reasoning": schema.VERBATIM_REASONING,
+    **{column: column for column in schema.ECOT_COLUMNS},
+}
+_ROW_NAMES = {column: name for name, column in ROW_COLUMNS.items()}
+_TEXT_ROWS = frozenset({"task", "policy_bins", "verbatim_prompt", "verbatim_reasoning"})
+_PIXEL_ROWS = frozenset({"gripper", "lookahead"})
+
+
+def _clean_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A row's raw column values (all or some of them) as `target` reads them: strings, pixels on the
+    prompt's grid."""
+    for name in row.keys() & _TEXT_ROWS:
+        row[name] = str(row[name] or "")
+    for name in row.keys() & _PIXEL_ROWS:
+        row[name] = pixel_on_grid(row[name])
+    return row
+
+
 def _row_fields(columns: dict[str, Any]) -> dict[str, Any]:
-    """An earlier frame's reasoning columns (`ReasoningHistory.earlier`) under a row's names and as
-    `EmmaPackInputsStep._rows` cleans them."""
-    named = {
-        schema.SUBTASK: "subtask",
-        schema.REASON: "reason",
-        schema.MOTION_PLAN: "motion",
-        schema.LOOKAHEAD_GRIPPER_PX: "lookahead",
-        schema.VERBATIM_REASONING: "verbatim_reasoning",
-    }
-    fields = {named.get(column, column): value for column, value in columns.items()}
-    if "lookahead" in fields:
-        fields["lookahead"] = pixel_on_grid(fields["lookahead"])
-    if "verbatim_reasoning" in fields:
-        fields["verbatim_reasoning"] = str(fields["verbatim_reasoning"] or "")
-    return fields
+    """An earlier frame's reasoning columns (`ReasoningHistory.earlier`) under a row's names, cleaned
+    as the batch's own rows are."""
+    return _clean_row({_ROW_NAMES[column]: value for column, value in columns.items()})
 
 
 @ProcessorStepRegistry.register(name="emma_pack_inputs")
@@ -362,25 +377,9 @@ class EmmaPackInputsStep(ProcessorStep):
         """Per-row task, current and look-ahead gripper pixels and the text targets."""
         columns = {
             "task": _as_list(data.get("task", ""), batch),
-            "gripper": _as_list(observation.get(schema.GRIPPER_PX), batch),
-            "lookahead": _as_list(observation.get(schema.LOOKAHEAD_GRIPPER_PX), batch),
-            "subtask": _as_list(observation.get(schema.SUBTASK), batch),
-            "reason": _as_list(observation.get(schema.REASON), batch),
-            "motion": _as_list(observation.get(schema.MOTION_PLAN), batch),
-            "policy_bins": _as_list(observation.get(schema.POLICY_BINS), batch),
-            "verbatim_prompt": _as_list(observation.get(schema.VERBATIM_PROMPT), batch),
-            "verbatim_reasoning": _as_list(observation.get(schema.VERBATIM_REASONING), batch),
-            **{column: _as_list(observation.get(column), batch) for column in schema.ECOT_COLUMNS},
+            **{name: _as_list(observation.get(column), batch) for name, column in ROW_COLUMNS.items()},
         }
-        return [self._clean({name: values[b] for name, values in columns.items()}) for b in range(batch)]
-
-    @staticmethod
-    def _clean(row: dict[str, Any]) -> dict[str, Any]:
-        """A row's raw column values as `target` reads them: strings, pixels on the prompt's grid."""
-        for name in ("task", "policy_bins", "verbatim_prompt", "verbatim_reasoning"):
-            row[name] = str(row[name] or "")
-        row["gripper"], row["lookahead"] = pixel_on_grid(row["gripper"]), pixel_on_grid(row["lookahead"])
-        return row
+        return [_clean_row({name: values[b] for name, values in columns.items()}) for b in range(batch)]
 
     def _pad(self, sequences: list[tuple[list[int], list[int], list[int], int]]) -> dict[str, torch.Tensor]:
         """[prompt + target] right-padded, labels -100 on the pads (and the prompt unless it is in the

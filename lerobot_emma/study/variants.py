@@ -29,7 +29,8 @@ INFERENCE_VARIANTS = {
 # Emma-X trained on reasoning written for earlier frames (`policy/stale_reasoning.py`): half the samples act
 # on the reasoning of a frame 1-30 steps back (an episode is 20-28 steps; `background` acts before its first
 # answer, ~24 steps in, on none), and the refresh modes that reuse reasoning, at their default settings,
-# on its checkpoint and on the plain one (`--stale-reasoning`)
+# on its checkpoint and on the plain one (`--stale-reasoning`; the plain one's every-5-steps row is the
+# refresh variant of that name)
 STALE = {
     "emma_x stale reasoning": [
         "--policy.cot_format=emma_x",
@@ -41,8 +42,8 @@ STALE_INFERENCE = {
     f"{weights}{suffix}": (weights, flags)
     for weights in ("emma_x", "emma_x stale reasoning")
     for suffix, flags in (
-        (", every 5 steps (high level)", ["--policy.reasoning_refresh=every_n_steps"]),
-        (", background (defaults)", ["--policy.reasoning_refresh=background"]),
+        (" every 5 steps (high level)", ["--policy.reasoning_refresh=every_n_steps"]),
+        (" background (defaults)", ["--policy.reasoning_refresh=background"]),
     )
 }
 # ECoT (Zawalski et al. 2024), the paper's main comparison; its MOVE REASONING is the heuristic annotator's

@@ -11,7 +11,7 @@ from lerobot_emma.study.common import Study, layouts, layouts_label, runs, seeds
 from lerobot_emma.study.evaluate import chunks
 from lerobot_emma.study.report import table
 from lerobot_emma.study.results import pooled
-from lerobot_emma.study.variants import select
+from lerobot_emma.study.variants import INFERENCE_VARIANTS, select
 
 
 def test_layout_specs_runs_and_labels():
@@ -32,9 +32,14 @@ def test_flags_pick_the_variants():
     trained, inference = select(parse_args(["--stale-reasoning"]))
     assert list(trained) == ["openvla", "emma_x", "emma_x stale reasoning"]
     assert {weights for weights, _ in inference.values()} == {"emma_x", "emma_x stale reasoning"}
-    assert inference["emma_x stale reasoning, background (defaults)"][1] == [
+    assert inference["emma_x stale reasoning background (defaults)"][1] == [
         "--policy.reasoning_refresh=background"
     ]
+    assert (
+        inference["emma_x every 5 steps (high level)"]
+        == INFERENCE_VARIANTS["emma_x every 5 steps (high level)"]
+    )
+    assert len(inference) == 4
     trained, inference = select(parse_args(["--variants=emma_x,emma_x background"]))
     assert list(trained) == ["emma_x"] and list(inference) == ["emma_x background"]
     with pytest.raises(SystemExit, match="unknown variants \\['emma_y'\\]"):
