@@ -194,6 +194,12 @@ class EmmaConfig(PreTrainedConfig):
     stale_reasoning_prob: float = 0.0
     stale_reasoning_max_steps: int = 0
     stale_reasoning_scopes: list[str] = field(default_factory=lambda: list(REUSE_SCOPES))
+    # Write how old a reused reasoning is, ` AGE: k;` between the prompt and the reasoning (k = control
+    # steps since the frame it was generated for, capped at `stale_reasoning_max_steps`), in the stale
+    # training samples and in every reuse at inference; a fresh reasoning gets nothing, so age 0 is plain
+    # training. Without it the same text is paired with the actions of up to K frames and the actions
+    # cannot follow its MOVEMENT (docs/simulation.md, item 25). Our own marker: no release has it.
+    stale_reasoning_age_input: bool = False
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256
     # Parameter dtype of the backbone; `lerobot-train` maps it to accelerate's mixed precision.
@@ -355,10 +361,20 @@ class EmmaConfig(PreTrainedConfig):
             )
         if self.stale_reasoning_on and self.cot_format == "openvla":
             raise ValueError("stale_reasoning_prob needs a reasoning format: cot_format='openvla' has none")
+        if self.stale_reasoning_age_input and not self.stale_reasoning_max_steps:
+            raise ValueError(
+                "stale_reasoning_age_input needs stale_reasoning_max_steps > 0: the ages written are capped "
+                "there, at the oldest the policy was trained on"
+            )
 
     @property
     def stale_reasoning_on(self) -> bool:
         return bool(self.stale_reasoning_prob and self.stale_reasoning_max_steps)
+
+    @property
+    def reasoning_age_cap(self) -> int:
+        """The oldest age written before a reused reasoning (`stale_reasoning_age_input`); 0 = none."""
+        return self.stale_reasoning_max_steps if self.stale_reasoning_age_input else 0
 
     def _validate_lora(self) -> None:
         if self.lora_rank < 0:

@@ -52,7 +52,12 @@ from lerobot_emma.policy.action_steps import (
 )
 from lerobot_emma.policy.configuration_emma import TINY_BACKBONE, EmmaConfig
 from lerobot_emma.policy.refresh import reasoning_prefix
-from lerobot_emma.policy.stale_reasoning import NO_REASONING, ReasoningHistory, StaleReasoning
+from lerobot_emma.policy.stale_reasoning import (
+    NO_REASONING,
+    ReasoningHistory,
+    StaleReasoning,
+    age_ids,
+)
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import (
     EMMA_GRID,
@@ -318,6 +323,9 @@ class EmmaPackInputsStep(ProcessorStep):
             prefix = action_prefix_ids(self.tokenizer, self.cot_format)
         else:
             prefix = self.kept(self.target({**row, **_row_fields(earlier)}, actions)[0], scope)
+            if prefix:
+                age = min(steps, stale.history.since_start(index))
+                prefix = [*age_ids(self.tokenizer, age, stale.age_cap), *prefix]
         if not prefix:
             return ids, positions, 0
         shift = len(prefix) - cut
@@ -426,7 +434,13 @@ def stale_reasoning(config: EmmaConfig, dataset_meta: Any | None) -> StaleReason
         return None
     history = ReasoningHistory.from_dataset(dataset_meta.root, config.cot_format)
     scopes = tuple(config.stale_reasoning_scopes)
-    return StaleReasoning(config.stale_reasoning_prob, config.stale_reasoning_max_steps, scopes, history)
+    return StaleReasoning(
+        config.stale_reasoning_prob,
+        config.stale_reasoning_max_steps,
+        scopes,
+        history,
+        age_cap=config.reasoning_age_cap,
+    )
 
 
 def make_emma_pre_post_processors(

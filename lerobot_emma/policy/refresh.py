@@ -16,7 +16,8 @@ the class (`refresh_mode`) and keeps the rows' `RowState`; a new mode is one cla
   else it is counted and dropped, and the next starts on the next step's frame.
 
 Staleness: `RowState.age` is the number of control steps since the frame the reasoning in use was
-generated on (0 on the step that generated it).
+generated on (0 on the step that generated it). A policy trained with `stale_reasoning_age_input` reads it:
+every reuse puts ` AGE: k;` between the prompt and the reused ids (`Reasoner.aged`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from lerobot_emma.model.generation import generate_action_ids, greedy_generate
 from lerobot_emma.model.modeling import OpenVLAModel
 from lerobot_emma.model.streams import Cut, Stream, advance, allowed_ids_bias, open_streams
 from lerobot_emma.policy.configuration_emma import EmmaConfig
+from lerobot_emma.policy.stale_reasoning import age_ids
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import ParsedReasoning, bins_to_ids
 from lerobot_emma.reasoning.parse import action_start, parse_generated, tag_start
@@ -120,6 +122,12 @@ class Reasoner:
         return reasoning_prefix(
             ids, self.tokenizer, self.action_tokenizer, cfg.cot_format, scope or cfg.reuse_scope
         )
+
+    def aged(self, prompt: Tensor, age: int) -> Tensor:
+        """The prompt a reuse of reasoning `age` steps old follows: with ` AGE: k;` after it when the policy
+        was trained to read it (`stale_reasoning_age_input`), else as it is."""
+        ids = age_ids(self.tokenizer, age, self.config.reasoning_age_cap)
+        return torch.cat([prompt.cpu(), torch.as_tensor(ids, dtype=torch.long)]) if ids else prompt
 
     def parsed(self, ids: list[int], ended: bool) -> ParsedReasoning:
         """The parse of generated ids (an EOS is appended when the row ended)."""
@@ -247,7 +255,11 @@ class EveryNSteps(RefreshMode):
     def plan(self, reasoner, rows, pixel_values, prompts, current_px) -> list[Planned]:
         refresh = [self.needs_refresh(row, px) for row, px in zip(rows, current_px, strict=True)]
         prefixes = [[] if fresh else row.prefix for row, fresh in zip(rows, refresh, strict=True)]
-        results = reasoner.generate(pixel_values, prompts, prefixes)
+        aged = [
+            prompt if fresh else reasoner.aged(prompt, row.age)
+            for prompt, row, fresh in zip(prompts, rows, refresh, strict=True)
+        ]
+        results = reasoner.generate(pixel_values, aged, prefixes)
         plans = reasoner.action_groups([parsed for _, parsed in results], pixel_values, prompts)
         for row, fresh, (ids, parsed) in zip(rows, refresh, results, strict=True):
             if fresh:
@@ -321,7 +333,11 @@ class Background(RefreshMode):
         the pending answers advanced in the same passes and new ones opened on this prefill."""
         model, marker = reasoner.model, reasoner.action_marker()
         prefixes = [row.prefix or marker for row in rows]
-        inputs = joined(prompts, prefixes)
+        aged = [
+            reasoner.aged(prompt, row.age) if row.prefix else prompt
+            for prompt, row in zip(prompts, rows, strict=True)
+        ]
+        inputs = joined(aged, prefixes)
         bias = allowed_ids_bias(model, reasoner.action_tokenizer.token_ids())
         cuts = []
         for row, prompt, full in zip(rows, prompts, inputs, strict=True):

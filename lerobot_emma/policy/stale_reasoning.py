@@ -14,9 +14,13 @@ reuse makes it:
 3. this frame's own target from the same cut on is trained: the MOVEMENT and the actions for `high_level`,
    the actions alone for `all_reasoning`.
 
+With `age_cap` (`--policy.stale_reasoning_age_input`), the kept part is preceded by ` AGE: k;` (k the
+frames between the two, capped at `age_cap`), as every reuse at inference is (`refresh.Reasoner.aged`).
+
 Before the episode's first frame there is no reasoning: an `all_reasoning` sample then keeps the action
 marker alone, as `background` acts before its first answer; a `high_level` one takes the first frame's
-reasoning (`every_n_steps` always starts from a full generation). A scope that keeps nothing (the
+reasoning (`every_n_steps` always starts from a full generation), whose age is then the frames since
+the episode's start. A scope that keeps nothing (the
 ablations without the high-level blocks) leaves the sample as it is. The other samples are unchanged, and
 with K = 0 or prob = 0 nothing is drawn, so training is bit for bit as without the option.
 
@@ -35,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_emma import schema
+from lerobot_emma.reasoning.targets import reasoning_age_ids
 
 # The columns a sample's reasoning is written from, per format (its prompt, gripper and actions are its
 # own frame's).
@@ -96,15 +101,24 @@ class ReasoningHistory:
     def earlier(self, index: int, steps: int, clamp: bool) -> dict[str, Any] | None:
         """The reasoning columns of the frame `steps` before frame `index` in its episode. Before the
         episode's first frame: that first frame's (`clamp`), else `NO_REASONING`."""
-        row = int(np.searchsorted(self._index, index))
-        if row >= len(self._index) or self._index[row] != index:
-            raise KeyError(f"frame index {index} is not in the reasoning history ({len(self)} frames)")
+        row = self._row(index)
         back = row - steps
         if back < self._start[row]:
             if not clamp:
                 return NO_REASONING
             back = int(self._start[row])
         return {name: values[back].as_py() for name, values in self._columns.items()}
+
+    def since_start(self, index: int) -> int:
+        """Frames between the episode's first frame and frame `index` (0 on the first)."""
+        row = self._row(index)
+        return row - int(self._start[row])
+
+    def _row(self, index: int) -> int:
+        row = int(np.searchsorted(self._index, index))
+        if row >= len(self._index) or self._index[row] != index:
+            raise KeyError(f"frame index {index} is not in the reasoning history ({len(self)} frames)")
+        return row
 
 
 @dataclass
@@ -115,6 +129,7 @@ class StaleReasoning:
     max_steps: int
     scopes: tuple[str, ...]
     history: ReasoningHistory
+    age_cap: int = 0  # write the kept reasoning's age, capped here (`age_ids`); 0 = never
 
     def draw(self) -> tuple[int, str]:
         """(k, scope) for one sample; k = 0: the sample stays fresh. Python's `random`, which LeRobot's
@@ -122,3 +137,11 @@ class StaleReasoning:
         if not self.max_steps or not self.prob or random.random() >= self.prob:
             return 0, ""
         return random.randint(1, self.max_steps), random.choice(self.scopes)
+
+
+def age_ids(tokenizer: Any, age: int | None, cap: int) -> list[int]:
+    """The ids written before a reasoning `age` steps old: ` AGE: min(age, cap);`, or none when it is
+    fresh (age 0), there is none (None) or `cap` is 0 (the option off)."""
+    if not cap or not age:
+        return []
+    return reasoning_age_ids(tokenizer, min(age, cap))

@@ -112,6 +112,14 @@ def _segments(
     return segments
 
 
+def reasoning_age_ids(tokenizer: Any, age: int) -> list[int]:
+    """Ids of ` AGE: {age};`, our own marker (not in any release), written between the prompt and a reused
+    reasoning that was generated `age` steps earlier (`EmmaConfig.stale_reasoning_age_input`)."""
+    if age < 1:
+        raise ValueError(f"a reused reasoning is at least 1 step old, got age {age}")
+    return _encode_after(tokenizer, "\n:", f" AGE: {age};")
+
+
 @functools.lru_cache(maxsize=8)
 def _anchor_ids(tokenizer: Any, anchor: str) -> tuple[int, ...]:
     return tuple(tokenizer(anchor, add_special_tokens=False)["input_ids"])

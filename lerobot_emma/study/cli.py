@@ -84,8 +84,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--stale-reasoning",
         action="store_true",
         help="also train Emma-X on reasoning written for earlier frames (stale_reasoning_prob 0.5, up to "
-        "30 steps back), and evaluate it and the plain Emma-X with every-5-steps and background refresh "
-        "at their defaults",
+        "30 steps back), without and with its age written as input, and evaluate them and the plain Emma-X "
+        "with every-5-steps and background refresh at their defaults",
     )
     add("--variants", default="", help="comma-separated subset of the variants to run (default: all)")
     add("--steps", type=int, default=5000, help="lerobot-train steps per variant")

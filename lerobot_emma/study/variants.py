@@ -28,19 +28,21 @@ INFERENCE_VARIANTS = {
 }
 # Emma-X trained on reasoning written for earlier frames (`policy/stale_reasoning.py`): half the samples act
 # on the reasoning of a frame 1-30 steps back (an episode is 20-28 steps; `background` acts before its first
-# answer, ~24 steps in, on none), and the refresh modes that reuse reasoning, at their default settings,
-# on its checkpoint and on the plain one (`--stale-reasoning`; the plain one's every-5-steps row is the
-# refresh variant of that name)
+# answer, ~24 steps in, on none), with and without its age written as input; and the refresh modes that
+# reuse reasoning, at their default settings, on their checkpoints and on the plain one
+# (`--stale-reasoning`; the plain one's every-5-steps row is the refresh variant of that name)
+_STALE_FLAGS = [
+    "--policy.cot_format=emma_x",
+    "--policy.stale_reasoning_prob=0.5",
+    "--policy.stale_reasoning_max_steps=30",
+]
 STALE = {
-    "emma_x stale reasoning": [
-        "--policy.cot_format=emma_x",
-        "--policy.stale_reasoning_prob=0.5",
-        "--policy.stale_reasoning_max_steps=30",
-    ]
+    "emma_x stale reasoning": _STALE_FLAGS,
+    "emma_x aged stale reasoning": [*_STALE_FLAGS, "--policy.stale_reasoning_age_input=true"],
 }
 STALE_INFERENCE = {
     f"{weights}{suffix}": (weights, flags)
-    for weights in ("emma_x", "emma_x stale reasoning")
+    for weights in ("emma_x", *STALE)
     for suffix, flags in (
         (" every 5 steps (high level)", ["--policy.reasoning_refresh=every_n_steps"]),
         (" background (defaults)", ["--policy.reasoning_refresh=background"]),

@@ -11,11 +11,11 @@ import torch
 from test_reuse import _batch, _policy, _scripted, _step, _target_rows
 
 from lerobot_emma.labels.motion import describe_motions
-from lerobot_emma.model.streams import advance
+from lerobot_emma.model.streams import advance, open_streams
 from lerobot_emma.policy import refresh
 from lerobot_emma.policy.refresh import reasoning_prefix
 from lerobot_emma.reasoning.cot import CotFields
-from lerobot_emma.reasoning.targets import build_target
+from lerobot_emma.reasoning.targets import build_target, reasoning_age_ids
 
 BACKGROUND = {"reasoning_refresh": "background"}
 GENERATE_FIRST = {**BACKGROUND, "background_first_step": "generate"}  # a scripted first reasoning
@@ -93,6 +93,35 @@ def test_a_complete_answer_replaces_the_reasoning_in_use(make_tiny, emma_dataset
     )
     assert policy._rows[0].pending is not None and policy._rows[0].pending_age == 0  # the next, on this frame
     assert passes[0] == 40 and info["dropped_reasoning"] == [0]
+
+
+def test_with_the_age_input_the_actions_follow_the_age_the_pending_answer_the_prompt(
+    make_tiny, emma_dataset, monkeypatch
+):
+    """`stale_reasoning_age_input`: the acting rows read prompt + ` AGE: k;` + the reasoning in use, while
+    the answer opened beside them continues the prompt alone (it shares the prompt's prefill)."""
+    policy, pre, _ = _policy(
+        make_tiny, **GENERATE_FIRST, stale_reasoning_max_steps=30, stale_reasoning_age_input=True
+    )
+    batch = _batch(pre, emma_dataset, [0])
+    _, prompts = _target_rows(batch)
+    first = _answer(policy, "grasp the carrot")
+    _scripted(monkeypatch, [prompts[0] + first])
+    opened = []
+
+    def recorded(model, pixel_values, inputs, cuts):
+        opened.append(([x.tolist() for x in inputs], [[c.length for c in row] for row in cuts]))
+        return open_streams(model, pixel_values, inputs, cuts)
+
+    monkeypatch.setattr(refresh, "open_streams", recorded)
+    for _ in range(3):
+        _step(policy, batch)
+    kept = reasoning_prefix(first, policy.tokenizer, policy.action_tokenizer, "emma_x", "all_reasoning")
+    age_1 = prompts[0] + reasoning_age_ids(policy.tokenizer, 1) + kept
+    assert opened[0] == ([age_1], [[len(age_1), len(prompts[0])]])  # step 2: act at age 1, open an answer
+    age_2 = prompts[0] + reasoning_age_ids(policy.tokenizer, 2) + kept
+    assert opened[1] == ([age_2], [[len(age_2)]])  # step 3: the answer is still pending
+    assert policy.last_info["staleness"] == [2]
 
 
 def test_unparsable_answers_are_dropped_and_counted(make_tiny, emma_dataset, monkeypatch):

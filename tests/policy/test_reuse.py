@@ -21,7 +21,7 @@ from lerobot_emma.policy.processor_emma import ATTENTION_MASK, INPUT_IDS, PROMPT
 from lerobot_emma.policy.refresh import reasoning_prefix
 from lerobot_emma.reasoning.action_tokenizer import ActionTokenizer
 from lerobot_emma.reasoning.cot import CotFields, bins_to_ids
-from lerobot_emma.reasoning.targets import build_target
+from lerobot_emma.reasoning.targets import build_target, reasoning_age_ids
 
 INDICES = [0, 3, 7, 12]
 ALL_MODES = ["every_step", "every_n_steps", "until_segment_end"]
@@ -121,6 +121,42 @@ def test_every_n_steps_refreshes_every_n_and_reuses_the_prefix_in_between(
         text = tokenizer.decode(reused)
         assert "SUBTASK:" in text and "NEXT GRIPPER: [56, 56]" in text and "MOVEMENT" not in text
         assert tokenizer.decode(row[len(prompt) + len(reused) :]).startswith("MOVEMENT:")
+
+
+def test_with_the_age_input_every_reuse_writes_its_age_after_the_prompt(make_tiny, emma_dataset, monkeypatch):
+    """`stale_reasoning_age_input`: prompt + ` AGE: k;` + the kept prefix, k the steps since the refresh
+    capped at `stale_reasoning_max_steps` (2); a refresh is the prompt alone."""
+    policy, pre, _ = _policy(
+        make_tiny,
+        reasoning_refresh="every_n_steps",
+        reasoning_refresh_steps=4,
+        stale_reasoning_max_steps=2,
+        stale_reasoning_age_input=True,
+    )
+    batch = _batch(pre, emma_dataset, [0, 3])
+    full, prompts = _target_rows(batch)
+    tokenizer = policy.tokenizer
+    aged = {  # prompt + AGE + the rest of the scripted target, per age written
+        age: [
+            p + reasoning_age_ids(tokenizer, age) + row[len(p) :]
+            for row, p in zip(full, prompts, strict=True)
+        ]
+        for age in (1, 2)
+    }
+    fake = _scripted(monkeypatch, full + aged[1] + aged[2])
+    for _ in range(5):
+        actions = _step(policy, batch)
+        assert (actions - batch["action"]).abs().max() <= 2 / 255
+        assert all(r.complete for r in policy.last_reasoning), [r.problems for r in policy.last_reasoning]
+    ages = [None, 1, 2, 2, None]  # ages 1, 2, 3 (written 2), then the refresh at 4
+    for call, age in zip(fake.calls, ages, strict=True):
+        for b, (row, prompt) in enumerate(zip(full, prompts, strict=True)):
+            if age is None:
+                assert call[b] == prompt
+                continue
+            prefix = reasoning_prefix(row[len(prompt) :], tokenizer, policy.action_tokenizer, "emma_x")
+            assert call[b] == prompt + reasoning_age_ids(tokenizer, age) + prefix
+    assert tokenizer.decode(reasoning_age_ids(tokenizer, 2)) == "AGE: 2;"
 
 
 def test_all_reasoning_scope_decodes_only_the_action_ids(make_tiny, emma_dataset, monkeypatch):

@@ -24,7 +24,7 @@ from lerobot_emma.policy.processor_emma import (
     REUSED_LENGTH,
     EmmaPackInputsStep,
 )
-from lerobot_emma.policy.stale_reasoning import NO_REASONING, ReasoningHistory, StaleReasoning
+from lerobot_emma.policy.stale_reasoning import NO_REASONING, ReasoningHistory, StaleReasoning, age_ids
 from lerobot_emma.reasoning.prompts import emma_x_prompt
 
 TASK = "put the carrot on the plate"
@@ -55,10 +55,10 @@ def test_the_history_gives_the_frame_k_steps_back_in_the_same_episode():
         history.earlier(13, 1, clamp=False)
 
 
-def _pack(tokenizer: Path, draws: list[tuple[int, str]] | None) -> EmmaPackInputsStep:
+def _pack(tokenizer: Path, draws: list[tuple[int, str]] | None, age_cap: int = 0) -> EmmaPackInputsStep:
     step = EmmaPackInputsStep(tokenizer_path=str(tokenizer))
     if draws is not None:
-        step.stale = StaleReasoning(1.0, 3, ("high_level", "all_reasoning"), _history())
+        step.stale = StaleReasoning(1.0, 3, ("high_level", "all_reasoning"), _history(), age_cap)
         step.stale.draw = iter(draws).__next__  # the draws the test works by hand
     return step
 
@@ -113,6 +113,32 @@ def test_stale_samples_are_the_reuses_ids_with_the_kept_part_masked(llama2_token
         assert out[ACTION_MASK][b].nonzero().flatten().tolist() == list(range(len(ids) - 8, len(ids) - 1))
 
 
+@pytest.mark.parametrize(("age_cap", "ages"), [(2, (1, 2, 2)), (1, (1, 1, 1))])
+def test_with_the_age_input_the_kept_part_follows_its_age(llama2_tokenizer_model: Path, age_cap, ages):
+    """` AGE: k;` before the kept part, k the frames between the two (a clamped draw reaches back to the
+    episode's first frame only) capped at `age_cap`; nothing before the action marker alone."""
+    draws = [(1, "high_level"), (5, "high_level"), (2, "all_reasoning"), (1, "all_reasoning")]
+    out = _packed(_pack(llama2_tokenizer_model, draws, age_cap), [11, 12, 12, 10])
+    tok = _pack(llama2_tokenizer_model, None).tokenizer
+    prompt = emma_x_prompt(TASK, [56, 112])
+    first_segment = "REASONING: the carrot is ahead\nSUBTASK: reach the carrot\n\nNEXT GRIPPER: [112, 56]\n\n"
+    first_frame = first_segment + "MOVEMENT:\nmove forward 30 steps;\n\nPOLICIES:\n"  # frame 10's, all of it
+    kept_and_trained = [
+        (f"AGE: {ages[0]}; {first_segment}", "MOVEMENT:\nmove forward 15 steps;\n\nPOLICIES:\n"),
+        (f"AGE: {ages[1]}; {first_segment}", "MOVEMENT:\nmove downward 9 steps;\n\nPOLICIES:\n"),
+        (f"AGE: {ages[2]}; {first_frame}", ""),
+        ("POLICIES:\n", ""),
+    ]
+    for b, (kept, trained) in enumerate(kept_and_trained):
+        ids, labels, n, reused = _row(out, b)
+        actions = "".join(tok.convert_ids_to_tokens(ids[-8:-1]))
+        assert ids == tok(f"{prompt} {kept}{trained}{actions}</s>")["input_ids"], b
+        assert n + reused == len(tok(f"{prompt} {kept}")["input_ids"]), b
+        assert labels[: n + reused] == [IGNORE_INDEX] * (n + reused), b
+        assert labels[n + reused :] == ids[n + reused :], b
+    assert age_ids(tok, 0, 2) == [] and age_ids(tok, None, 2) == [] and age_ids(tok, 5, 0) == []
+
+
 def test_without_stale_reasoning_training_is_bit_for_bit_as_before(make_tiny, emma_dataset):
     """K = 0 (or p = 0) attaches nothing: the same batch, and no random number drawn."""
     raw = raw_batch(emma_dataset, [0, 3, 7, 12])
@@ -157,6 +183,7 @@ def test_lerobot_trains_on_stale_samples_of_its_own_dataset(make_tiny, emma_data
             {"cot_format": "openvla", "stale_reasoning_prob": 0.5, "stale_reasoning_max_steps": 3},
             "openvla' has none",
         ),
+        ({"stale_reasoning_age_input": True}, "needs stale_reasoning_max_steps > 0"),
     ],
 )
 def test_bad_stale_reasoning_settings_are_refused(fields, match):

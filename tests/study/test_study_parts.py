@@ -30,8 +30,9 @@ def test_flags_pick_the_variants():
     trained, inference = select(parse_args(["--ecot", "--ablations", "--refresh-variants"]))
     assert len(trained) == 6 and len(inference) == 3
     trained, inference = select(parse_args(["--stale-reasoning"]))
-    assert list(trained) == ["openvla", "emma_x", "emma_x stale reasoning"]
-    assert {weights for weights, _ in inference.values()} == {"emma_x", "emma_x stale reasoning"}
+    assert list(trained) == ["openvla", "emma_x", "emma_x stale reasoning", "emma_x aged stale reasoning"]
+    assert trained["emma_x aged stale reasoning"][-1] == "--policy.stale_reasoning_age_input=true"
+    assert {weights for weights, _ in inference.values()} == {"emma_x", *list(trained)[2:]}
     assert inference["emma_x stale reasoning background (defaults)"][1] == [
         "--policy.reasoning_refresh=background"
     ]
@@ -39,7 +40,7 @@ def test_flags_pick_the_variants():
         inference["emma_x every 5 steps (high level)"]
         == INFERENCE_VARIANTS["emma_x every 5 steps (high level)"]
     )
-    assert len(inference) == 4
+    assert len(inference) == 6
     trained, inference = select(parse_args(["--variants=emma_x,emma_x background"]))
     assert list(trained) == ["emma_x"] and list(inference) == ["emma_x background"]
     with pytest.raises(SystemExit, match="unknown variants \\['emma_y'\\]"):
