@@ -197,8 +197,8 @@ class EmmaConfig(PreTrainedConfig):
     # Write how old a reused reasoning is, ` AGE: k;` between the prompt and the reasoning (k = control
     # steps since the frame it was generated for, capped at `stale_reasoning_max_steps`), in the stale
     # training samples and in every reuse at inference; a fresh reasoning gets nothing, so age 0 is plain
-    # training. Without it the same text is paired with the actions of up to K frames and the actions
-    # cannot follow its MOVEMENT (docs/simulation.md, item 25). Our own marker: no release has it.
+    # training. It tells a stale sample from a fresh one; measured on the sim study it does not restore
+    # the success (docs/simulation.md, item 25). Our own marker: no release has it.
     stale_reasoning_age_input: bool = False
     # Number of uniform action bins on [-1, 1] (OpenVLA's action tokenizer uses 256).
     n_action_bins: int = 256
